@@ -1,0 +1,39 @@
+"""Constraint costs of Algorithm 1 (ERRATA item 13) and of the GBSP baseline.
+
+For a linearized, tightened constraint ``c = G x + m + gamma < 0`` the barrier methods add
+``-(1/t) log(-c)`` to the stage cost, whose gradient is ``G^T / (t (-c))`` and Hessian
+``G^T G / (t c^2)``.
+
+Way out of an infeasible start: a log barrier needs ``c < 0``, which closed-loop replanning does
+not guarantee (a new belief can tighten a constraint past the warm start).  We use the *relaxed*
+log barrier (Hauser & Saccon 2006): for a slack ``s = -c`` below ``delta`` it continues as the
+quadratic that matches value, slope and curvature at ``s = delta``::
+
+    B(s) = -log(s) / t                                              s >  delta
+    B(s) = ( 1/2 ((s - 2 delta)/delta)^2 - 1/2 - log(delta) ) / t    s <= delta
+
+so the cost stays finite and smooth, and the iLQR steps push an infeasible plan back inside.  The
+line search (ERRATA item 15) keeps a strictly feasible plan strictly feasible, so on feasible
+plans the relaxed barrier equals the log barrier wherever the solution has slack above ``delta``.
+
+GBSP instead uses the soft penalty ``w max(0, c)^2``.
+"""
+import numpy as np
+from numba import njit
+
+BARRIER = 0  # relaxed log barrier, weight 1/t
+SOFT = 1     # quadratic hinge, weight w
+
+
+@njit(cache=True)
+def constraint_cost(c, mode, t, delta, weight):
+    """``(value, d value/dc, d^2 value/dc^2)`` of the cost of one constraint value ``c``."""
+    if mode == SOFT:
+        if c <= 0.0:
+            return 0.0, 0.0, 0.0
+        return weight * c * c, 2.0 * weight * c, 2.0 * weight
+    s = -c
+    if s > delta:
+        return -np.log(s) / t, 1.0 / (t * s), 1.0 / (t * s * s)
+    r = (s - 2.0 * delta) / delta
+    return (0.5 * r * r - 0.5 - np.log(delta)) / t, -r / (t * delta), 1.0 / (t * delta * delta)

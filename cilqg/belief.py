@@ -1,0 +1,121 @@
+"""Belief dynamics of Sec. IV-A: Algorithm 2 (Variance Propagation).
+
+Along a nominal trajectory the expected-measurement approximation (`eq:fake_measurement`) keeps
+the belief mean on the nominal, so only the covariance is propagated.  It depends on the nominal
+(through ``A``, ``W`` and ``V`` proportional to speed) but not on the deviation variables of the
+inner loop; that is why the outer loop of Algorithm 1 recomputes it (ERRATA item 3).
+"""
+import numpy as np
+from numba import njit
+
+from .linalg import sandwich, spd_inverse, symmetrize
+from .model import NU, NW, NX, dynamics_jacobians, measurement_covariance, measurement_jacobians
+
+COV_NONE = 0    # CILQR: deterministic, Sigma = 0
+COV_CLOSED = 1  # CILQG, GBSP: prior and measurement update
+COV_OPEN = 2    # Open CILQG: prior only (ERRATA item 4)
+
+
+@njit(cache=True)
+def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
+    """`eq:KF_prior`: ``Sigma^p = A Sigma^m A^T + W Sigma_w W^T``."""
+    sandwich(A, Sigma_m, out, tmp4)
+    sandwich(W, sigma_w, wsw, tmp42)
+    n = out.shape[0]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] += wsw[i, j]
+
+
+@njit(cache=True)
+def kalman_update(Sigma_p, H, R, out, K, scratch):
+    """`eq:KF_measurement` (ERRATA item 1), Joseph form.
+
+    ``S = H Sigma^p H^T + R`` with ``R = V Sigma_v V^T``, ``K = Sigma^p H^T S^-1``,
+    ``Sigma^m = (I - K H) Sigma^p (I - K H)^T + K R K^T``; ``K`` receives the gain.
+    Returns False if ``S`` is singular.  ``scratch`` holds six ``(n, n)`` work blocks (``r = n``).
+    """
+    PHt, S, Sinv, IKH, tmp, krk = scratch
+    n = Sigma_p.shape[0]
+    r = H.shape[0]
+    for i in range(n):
+        for j in range(r):
+            s = 0.0
+            for k in range(n):
+                s += Sigma_p[i, k] * H[j, k]
+            PHt[i, j] = s
+    for i in range(r):
+        for j in range(r):
+            s = R[i, j]
+            for k in range(n):
+                s += H[i, k] * PHt[k, j]
+            S[i, j] = s
+    if not spd_inverse(S, Sinv, tmp):
+        return False
+    for i in range(n):
+        for j in range(r):
+            s = 0.0
+            for k in range(r):
+                s += PHt[i, k] * Sinv[k, j]
+            K[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 1.0 if i == j else 0.0
+            for k in range(r):
+                s -= K[i, k] * H[k, j]
+            IKH[i, j] = s
+    sandwich(IKH, Sigma_p, out, tmp)
+    sandwich(K, R, krk, tmp)
+    for i in range(n):
+        for j in range(n):
+            out[i, j] += krk[i, j]
+    symmetrize(out)
+    return True
+
+
+@njit(cache=True)
+def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbase, mode, Sigma, dSigma_dv):
+    """Algorithm 2 (Variance Propagation): ``Sigma[k]`` for ``k = 0..N`` along the nominal ``(X, U)``.
+
+    for k = 0 .. N-1:
+        A_k, W_k at (x_k, u_k); H_{k+1}, V_{k+1} at x_{k+1}          # eq:linearize, eq:coefficient
+        Sigma^p_{k+1} = A_k Sigma^m_k A_k^T + W_k Sigma_w W_k^T         # eq:KF_prior
+        Sigma^m_{k+1} = Joseph update with S = H Sigma^p H^T + V Sigma_v V^T   # eq:KF_measurement
+    ``mode`` is COV_CLOSED (with the update), COV_OPEN (prior only) or COV_NONE (Sigma = 0).
+
+    ``dSigma_dv[k]`` is the sensitivity of ``Sigma^m_k`` to the speed ``v_k`` of the nominal at
+    that step through the measurement noise ``R_k = v_k^2 Sigma_v``: at the optimal gain the
+    Joseph form is stationary in ``K``, so ``dSigma^m = K dR K^T = 2 v_k K Sigma_v K^T``.  It is
+    zero without a measurement update.  Returns False if an innovation covariance was singular.
+    """
+    N = U.shape[0]
+    A, B, W = np.empty((NX, NX)), np.empty((NX, NU)), np.empty((NX, NW))
+    H, V, R = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX))
+    Sp, K, KS = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX))
+    tmp4, tmp42, wsw = np.empty((NX, NX)), np.empty((NX, NW)), np.empty((NX, NX))
+    scratch = (np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)),
+               np.empty((NX, NX)), np.empty((NX, NX)))
+    ok = True
+    dSigma_dv[:] = 0.0
+    Sigma[:] = 0.0
+    if mode == COV_NONE:
+        return ok
+    Sigma[0] = Sigma0
+    for k in range(N):
+        dynamics_jacobians(X[k], U[k], dt, wheelbase, A, B, W)
+        kalman_prior(Sigma[k], A, W, sigma_w, Sp, tmp4, tmp42, wsw)
+        if mode == COV_OPEN:
+            Sigma[k + 1] = Sp
+            continue
+        measurement_jacobians(X[k + 1], H, V)
+        measurement_covariance(X[k + 1], sigma_v, meas_floor, R)
+        if not kalman_update(Sp, H, R, Sigma[k + 1], K, scratch):
+            Sigma[k + 1] = Sp
+            ok = False
+            continue
+        sandwich(K, sigma_v, dSigma_dv[k + 1], KS)
+        two_v = 2.0 * X[k + 1, 2]
+        for i in range(NX):
+            for j in range(NX):
+                dSigma_dv[k + 1, i, j] *= two_v
+    return ok

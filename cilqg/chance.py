@@ -1,0 +1,121 @@
+"""Chance constraints of Sec. IV-B: Algorithm 3 (Chance-Constraint).
+
+State constraints ``g_i(x) <= 0`` at step ``k``, in this order:
+
+* polygon obstacle ``i`` (Sec. IV-B-1, ERRATA item 9): ``g = eta_i - phi_i(px, py)``;
+* moving obstacle ``j`` (Sec. IV-B-2, ERRATA item 10): ``g = eta_j - ||p - p_obs_jk||`` whose
+  uncertainty adds ``Sigma_obs_jk`` to the ego position covariance;
+* the speed bound ``g = -v`` (ERRATA item 6), a hard bound that is not tightened.
+
+Algorithm 3 linearizes each at the nominal state, ``G = dg/dx``, ``m = g(x_bar) - G x_bar``
+(`eq:linearize_constraint2`, ERRATA item 7), and tightens it by
+``gamma = sqrt(G Sigma G^T) Phi^-1(p)`` (`eq:calculate-gamma`, ERRATA item 8), so that
+``G x + m + gamma <= 0`` holds the chance constraint to first order.
+"""
+import numpy as np
+from numba import njit
+
+from .geometry import polygon_signed_distance
+from .linalg import quad_form
+from .model import NX
+
+
+@njit(cache=True)
+def n_state_constraints(poly_nv, mov_margin):
+    return poly_nv.shape[0] + mov_margin.shape[0] + 1
+
+
+@njit(cache=True)
+def state_constraints(x, k, poly_verts, poly_nv, poly_margin, mov_mean, mov_cov, mov_margin,
+                      g, dg, extra_cov, tighten):
+    """Values ``g[i]``, gradients ``dg[i] = dg_i/dx`` at ``x``; ``extra_cov[i]`` the 2x2 obstacle
+    position covariance added to the ego's; ``tighten[i]`` whether it is a chance constraint."""
+    grad = np.empty(2)
+    i = 0
+    for p in range(poly_nv.shape[0]):
+        phi = polygon_signed_distance(x[0], x[1], poly_verts[p], poly_nv[p], grad)
+        g[i] = poly_margin[p] - phi
+        dg[i, 0], dg[i, 1], dg[i, 2], dg[i, 3] = -grad[0], -grad[1], 0.0, 0.0
+        extra_cov[i] = 0.0
+        tighten[i] = True
+        i += 1
+    for j in range(mov_margin.shape[0]):
+        dx, dy = x[0] - mov_mean[j, k, 0], x[1] - mov_mean[j, k, 1]
+        dist = max(np.sqrt(dx * dx + dy * dy), 1e-9)
+        g[i] = mov_margin[j] - dist
+        dg[i, 0], dg[i, 1], dg[i, 2], dg[i, 3] = -dx / dist, -dy / dist, 0.0, 0.0
+        extra_cov[i] = mov_cov[j, k]
+        tighten[i] = True
+        i += 1
+    g[i] = -x[2]
+    dg[i, 0], dg[i, 1], dg[i, 2], dg[i, 3] = 0.0, 0.0, -1.0, 0.0
+    extra_cov[i] = 0.0
+    tighten[i] = False
+
+
+@njit(cache=True)
+def tightening(G, Sigma, extra_cov, z):
+    """``gamma = Phi^-1(p) sqrt(G (Sigma + Sigma_obs) G^T)`` (`eq:calculate-gamma`)."""
+    s = 0.0
+    for a in range(NX):
+        for b in range(NX):
+            s += G[a] * Sigma[a, b] * G[b]
+    for a in range(2):
+        for b in range(2):
+            s += G[a] * extra_cov[a, b] * G[b]
+    return z * np.sqrt(max(s, 0.0))
+
+
+@njit(cache=True)
+def chance_constraint(xbar, k, Sigma, dSigma_dv, z, poly_verts, poly_nv, poly_margin, mov_mean, mov_cov,
+                      mov_margin, G, m, gamma, dgamma_dv, extra, tighten, g):
+    """Algorithm 3 (Chance-Constraint) at step ``k``: ``G``, ``m``, ``gamma`` of every state constraint.
+
+    G = dg/dx (x_bar);  m = g(x_bar) - G x_bar            # eq:linearize_constraint2 (ERRATA 7)
+    gamma = sqrt(G Sigma G^T) Phi^-1(p)                  # eq:calculate-gamma (ERRATA 8)
+    ``dgamma_dv`` is the first-order change of ``gamma`` with the speed of the nominal at this step
+    (``belief.variance_propagation``): ``Phi^-1(p) G dSigma/dv G^T / (2 sqrt(G Sigma G^T))``.
+    ``extra``/``tighten`` receive each constraint's obstacle covariance and whether it is tightened;
+    ``g`` receives the constraint values.
+    """
+    nc = G.shape[0]
+    state_constraints(xbar, k, poly_verts, poly_nv, poly_margin, mov_mean, mov_cov, mov_margin,
+                      g, G, extra, tighten)
+    for i in range(nc):
+        gx = 0.0
+        for a in range(NX):
+            gx += G[i, a] * xbar[a]
+        m[i] = g[i] - gx
+        gamma[i] = tightening(G[i], Sigma, extra[i], z) if tighten[i] else 0.0
+        dgamma_dv[i] = 0.0
+        if tighten[i] and gamma[i] > 0.0:
+            dgamma_dv[i] = 0.5 * z * z * quad_form(G[i], dSigma_dv) / gamma[i]
+
+
+@njit(cache=True)
+def retighten(Gx, Ex, tight, Sigma, z, gamma):
+    """``gamma[k, i]`` of the fixed linearizations ``Gx`` for a new covariance sequence ``Sigma``."""
+    for k in range(1, Gx.shape[0]):
+        for i in range(Gx.shape[1]):
+            gamma[k, i] = tightening(Gx[k, i], Sigma[k], Ex[k, i], z) if tight[k, i] else 0.0
+
+
+def control_chance_constraint(accel_bounds, curvature_bounds, sigma_w, z, wheelbase):
+    """Algorithm 3 for the controls (ERRATA item 11): bounds on ``u = [a, delta]``.
+
+    The noise enters the acceleration and the curvature, so the box holds on ``a + w_a`` and
+    ``kappa(delta) + w_kappa``; each bound is tightened by ``sqrt(Sigma_w,ii) Phi^-1(p)``.  Since
+    ``kappa(delta) = tan(delta)/L`` is monotonic, the curvature bound is the bound
+    ``atan(L kappa)`` on ``delta``.  Returns ``(u_lo, u_hi)``; an empty interval (noise too large
+    for the box) collapses to its midpoint.
+    """
+    ga, gk = z * np.sqrt(max(sigma_w[0, 0], 0.0)), z * np.sqrt(max(sigma_w[1, 1], 0.0))
+    a_lo, a_hi = accel_bounds[0] + ga, accel_bounds[1] - ga
+    k_lo, k_hi = curvature_bounds[0] + gk, curvature_bounds[1] - gk
+    if a_lo > a_hi:
+        a_lo = a_hi = 0.5 * (a_lo + a_hi)
+    if k_lo > k_hi:
+        k_lo = k_hi = 0.5 * (k_lo + k_hi)
+    lo = np.array([a_lo, np.arctan(wheelbase * k_lo)])
+    hi = np.array([a_hi, np.arctan(wheelbase * k_hi)])
+    return lo, hi

@@ -1,0 +1,103 @@
+"""Obstacle geometry: signed distance to convex polygons (Sec. IV-B-1) and footprints.
+
+Polygons are stored padded: ``verts[i, :nv[i]]`` are the counter-clockwise vertices of obstacle
+``i``.  The signed distance ``phi`` is positive outside, negative inside, and its gradient is the
+unit vector from the closest boundary point to the query point (outside) or the outward normal of
+the closest edge (inside).  Because ``phi`` is convex outside a convex polygon, its linearization
+``phi(x_bar) + grad phi (x - x_bar)`` under-estimates it: the half space of the convex feasible set
+lies entirely outside the obstacle.
+"""
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def polygon_signed_distance(px, py, verts, nv, grad):
+    """Signed distance from ``(px, py)`` to the convex CCW polygon ``verts[:nv]``; ``grad`` gets its gradient."""
+    best = np.inf
+    inside = True
+    max_sep = -np.inf
+    nx_in, ny_in = 0.0, 0.0
+    gx, gy = 0.0, 0.0
+    for i in range(nv):
+        ax, ay = verts[i, 0], verts[i, 1]
+        j = i + 1 if i + 1 < nv else 0
+        bx, by = verts[j, 0], verts[j, 1]
+        ex, ey = bx - ax, by - ay
+        elen = np.sqrt(ex * ex + ey * ey)
+        nx, ny = ey / elen, -ex / elen  # outward normal of a CCW polygon
+        sep = nx * (px - ax) + ny * (py - ay)
+        if sep > 0.0:
+            inside = False
+        if sep > max_sep:
+            max_sep = sep
+            nx_in, ny_in = nx, ny
+        t = ((px - ax) * ex + (py - ay) * ey) / (elen * elen)
+        t = min(1.0, max(0.0, t))
+        cx, cy = ax + t * ex, ay + t * ey
+        dx, dy = px - cx, py - cy
+        dist = np.sqrt(dx * dx + dy * dy)
+        if dist < best:
+            best = dist
+            if dist > 1e-12:
+                gx, gy = dx / dist, dy / dist
+            else:
+                gx, gy = nx, ny
+    if inside:
+        grad[0], grad[1] = nx_in, ny_in
+        return max_sep
+    grad[0], grad[1] = gx, gy
+    return best
+
+
+def signed_distance(point, polygon):
+    """numpy-facing signed distance and gradient for one polygon ``(V, 2)``."""
+    verts = np.ascontiguousarray(polygon, dtype=float)
+    grad = np.empty(2)
+    d = polygon_signed_distance(float(point[0]), float(point[1]), verts, verts.shape[0], grad)
+    return d, grad
+
+
+def oriented_box(cx, cy, heading, length, width):
+    """CCW corners ``(4, 2)`` of a ``length x width`` box centred at ``(cx, cy)`` with ``heading``."""
+    c, s = np.cos(heading), np.sin(heading)
+    hl, hw = 0.5 * length, 0.5 * width
+    local = np.array([[hl, -hw], [hl, hw], [-hl, hw], [-hl, -hw]])
+    return np.column_stack([cx + c * local[:, 0] - s * local[:, 1], cy + s * local[:, 0] + c * local[:, 1]])
+
+
+def polygons_overlap(P, Q):
+    """Separating-axis test for two convex polygons ``(n, 2)``, ``(m, 2)``: True if they intersect."""
+    for poly in (P, Q):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.column_stack([edges[:, 1], -edges[:, 0]])
+        pa, pb = P @ normals.T, Q @ normals.T
+        if np.any(pa.max(axis=0) < pb.min(axis=0)) or np.any(pb.max(axis=0) < pa.min(axis=0)):
+            return False
+    return True
+
+
+def polygon_area(poly):
+    """Signed area (positive for counter-clockwise vertices)."""
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def is_convex_ccw(poly, tol=1e-12):
+    """True if ``poly`` is a strictly convex, counter-clockwise, non-degenerate polygon."""
+    if poly.shape[0] < 3 or polygon_area(poly) <= tol:
+        return False
+    e1 = np.roll(poly, -1, axis=0) - poly
+    e2 = np.roll(e1, -1, axis=0)
+    cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    return bool(np.all(cross > tol))
+
+
+def ellipse_points(mean, cov, radius2, n=48):
+    """Boundary ``(n+1, 2)`` of ``{x: (x-mean)^T cov^-1 (x-mean) = radius2}`` (closed polyline)."""
+    vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    vals = np.clip(vals, 0.0, None)
+    ang = np.linspace(0.0, 2 * np.pi, n + 1)
+    circle = np.stack([np.cos(ang), np.sin(ang)])
+    pts = vecs @ (np.sqrt(radius2 * vals)[:, None] * circle)
+    return (pts.T + np.asarray(mean)[None, :2])

@@ -1,0 +1,249 @@
+"""The planning problem, the four methods of Sec. V, and the plan a solve returns."""
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import norm
+
+from .barrier import BARRIER, SOFT
+from .belief import COV_CLOSED, COV_NONE, COV_OPEN, variance_propagation
+from .chance import control_chance_constraint, n_state_constraints, state_constraints, tightening
+from .model import NU, NX, curvature
+from . import solver as _k
+
+
+@dataclass(frozen=True)
+class Method:
+    """A configuration of the one solver of Algorithm 1."""
+
+    name: str
+    covariance: int      # COV_CLOSED, COV_OPEN or COV_NONE: which belief tightens the constraints
+    penalty: int         # BARRIER (hard, log barrier) or SOFT (quadratic penalty)
+    tighten: bool        # False: deterministic planning, gamma = 0 (CILQR)
+    label: str = ""
+
+
+METHODS = {
+    "cilqg": Method("cilqg", COV_CLOSED, BARRIER, True, "CILQG"),
+    "cilqr": Method("cilqr", COV_NONE, BARRIER, False, "CILQR"),
+    "gbsp": Method("gbsp", COV_CLOSED, SOFT, True, "GBSP"),
+    "open-cilqg": Method("open-cilqg", COV_OPEN, BARRIER, True, "Open CILQG"),
+}
+
+
+def get_method(name):
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r} (choose from {', '.join(METHODS)})") from None
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Barrier schedule and iteration limits of Algorithm 1."""
+
+    t0: float = 1.0            # initial barrier parameter t
+    mu: float = 8.0            # t <- mu t per outer iteration
+    t_max: float = 1000.0      # final t: the barrier's duality gap is (number of constraints)/t
+    relax_delta: float = 1e-3  # slack below which the log barrier continues as a quadratic
+    soft_weight: float = 50.0  # GBSP: weight of the soft penalty w max(0, c)^2
+    tol_inner: float = 1e-4    # inner loop: stop when the relative cost decrease is below this
+    tol_x: float = 1e-2        # outer loop: converged when the plan moved less than this [state units]
+    max_outer: int = 12
+    max_inner: int = 30
+    max_line_search: int = 12
+    rho0: float = 1e-6
+    rho_max: float = 1e6
+
+
+@dataclass
+class Problem:
+    """One planning problem: initial belief, reference, costs, noise, obstacles over the horizon."""
+
+    x0: np.ndarray                 # (4,) belief mean
+    cov0: np.ndarray               # (4, 4) belief covariance
+    ref: np.ndarray                # (N+1, 4) reference states
+    Q: np.ndarray                  # (N+1, 4, 4) state weights, Q[N] the terminal weight Q_f
+    R: np.ndarray                  # (2, 2) control weight
+    sigma_w: np.ndarray            # (2, 2) actuator noise [w_a, w_kappa]
+    sigma_v: np.ndarray            # (4, 4) measurement noise m
+    accel_bounds: np.ndarray       # (2,) [a_min, a_max]
+    curvature_bounds: np.ndarray   # (2,) [kappa_min, kappa_max]
+    dt: float
+    wheelbase: float
+    p: float
+    polygons: list = field(default_factory=list)       # convex CCW (V, 2) arrays
+    poly_margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    mov_mean: np.ndarray = None    # (M, N+1, 2) predicted obstacle positions
+    mov_cov: np.ndarray = None     # (M, N+1, 2, 2) their covariances
+    mov_margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    meas_floor: float = 1e-6
+    settings: SolverSettings = field(default_factory=SolverSettings)
+
+    def __post_init__(self):
+        N = self.horizon
+        if self.mov_mean is None:
+            self.mov_mean = np.zeros((0, N + 1, 2))
+            self.mov_cov = np.zeros((0, N + 1, 2, 2))
+        vmax = max([len(p) for p in self.polygons], default=3)
+        self._verts = np.zeros((len(self.polygons), vmax, 2))
+        self._nv = np.zeros(len(self.polygons), dtype=np.int64)
+        for i, poly in enumerate(self.polygons):
+            self._verts[i, :len(poly)] = poly
+            self._nv[i] = len(poly)
+
+    @property
+    def horizon(self):
+        return self.ref.shape[0] - 1
+
+    @property
+    def z(self):
+        """``Phi^-1(p)``, the tightening factor of `eq:calculate-gamma`."""
+        return float(norm.ppf(self.p))
+
+    def obstacle_arrays(self):
+        return (self._verts, self._nv, np.asarray(self.poly_margin, float), np.ascontiguousarray(self.mov_mean),
+                np.ascontiguousarray(self.mov_cov), np.asarray(self.mov_margin, float))
+
+    def constraint_names(self):
+        names = [f"obstacle{i}" for i in range(len(self.polygons))]
+        names += [f"moving{j}" for j in range(len(self.mov_margin))]
+        return names + ["speed"]
+
+
+CONTROL_CONSTRAINT_NAMES = ("accel_max", "accel_min", "curvature_max", "curvature_min")
+
+
+@dataclass
+class Plan:
+    """What a solve returns."""
+
+    method: str
+    states: np.ndarray        # (N+1, 4)
+    controls: np.ndarray      # (N, 2)
+    cov: np.ndarray           # (N+1, 4, 4): the method's own belief covariance along the plan
+    status: str
+    solve_ms: float
+    outer_iterations: int
+    inner_iterations: int
+    cost: float
+    max_constraint: float     # largest linearized, tightened constraint value the solver saw
+    profile: dict = None      # phase -> seconds, when solved with profile=True
+
+    @property
+    def ok(self):
+        return self.status in ("converged", "max_iterations")
+
+
+def shift(controls):
+    """Warm start for the next receding-horizon step: drop ``u_0``, repeat the last control."""
+    return np.concatenate([controls[1:], controls[-1:]], axis=0)
+
+
+def _settings_vectors(problem, method):
+    s = problem.settings
+    fset = np.zeros(_k.N_FSET)
+    fset[_k.F_DT], fset[_k.F_WHEELBASE] = problem.dt, problem.wheelbase
+    fset[_k.F_Z] = problem.z if method.tighten else 0.0
+    fset[_k.F_T0], fset[_k.F_MU], fset[_k.F_TMAX] = s.t0, s.mu, s.t_max
+    fset[_k.F_DELTA], fset[_k.F_WEIGHT] = s.relax_delta, s.soft_weight
+    fset[_k.F_TOL_INNER], fset[_k.F_TOL_X] = s.tol_inner, s.tol_x
+    fset[_k.F_RHO0], fset[_k.F_RHO_MAX], fset[_k.F_MEAS_FLOOR] = s.rho0, s.rho_max, problem.meas_floor
+    iset = np.zeros(_k.N_ISET, dtype=np.int64)
+    iset[_k.I_MAX_OUTER], iset[_k.I_MAX_INNER], iset[_k.I_MAX_LS] = s.max_outer, s.max_inner, s.max_line_search
+    iset[_k.I_COV_MODE], iset[_k.I_PENALTY] = method.covariance, method.penalty
+    return fset, iset
+
+
+def control_bounds(problem, method):
+    """Tightened ``(u_lo, u_hi)`` of the method (ControlChanceConstraint, ERRATA item 11)."""
+    z = problem.z if method.tighten else 0.0
+    return control_chance_constraint(problem.accel_bounds, problem.curvature_bounds, problem.sigma_w, z,
+                                     problem.wheelbase)
+
+
+def solve(problem, method="cilqg", warm_start=None, profile=False):
+    """Plan from ``problem``'s initial belief with ``method``; never raises on a hard instance.
+
+    ``warm_start`` is an ``(N, 2)`` control sequence (e.g. ``shift(previous.controls)``); the
+    default starts from zero controls.  The returned plan always holds controls; its ``status``
+    says whether the solver converged.
+    """
+    m = get_method(method) if isinstance(method, str) else method
+    N = problem.horizon
+    U0 = np.zeros((N, NU)) if warm_start is None else np.ascontiguousarray(warm_start, dtype=float)
+    fset, iset = _settings_vectors(problem, m)
+    u_lo, u_hi = control_bounds(problem, m)
+    X, U = np.empty((N + 1, NX)), np.empty((N, NU))
+    Sigma = np.empty((N + 1, NX, NX))
+    stats, prof = np.zeros(_k.N_STATS), np.zeros(_k.N_PHASES)
+    t0 = time.perf_counter()
+    _k.plan(np.ascontiguousarray(problem.x0, float), np.ascontiguousarray(problem.cov0, float), U0,
+                       np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
+                       np.ascontiguousarray(problem.R, float), np.ascontiguousarray(problem.sigma_w, float),
+                       np.ascontiguousarray(problem.sigma_v, float), u_lo, u_hi, problem.obstacle_arrays(),
+                       fset, iset, X, U, Sigma, stats, prof, profile)
+    solve_ms = 1e3 * (time.perf_counter() - t0)
+    prof_dict = None
+    if profile:
+        prof_dict = {name: float(prof[i]) for i, name in enumerate(_k.PHASE_NAMES)}
+    return Plan(method=m.name, states=X, controls=U, cov=Sigma, status=_k.STATUS_NAMES[int(stats[_k.S_STATUS])],
+                solve_ms=solve_ms, outer_iterations=int(stats[_k.S_OUTER]), inner_iterations=int(stats[_k.S_INNER]),
+                cost=float(stats[_k.S_COST]), max_constraint=float(stats[_k.S_CMAX]), profile=prof_dict)
+
+
+def closed_loop_covariance(problem, states, controls):
+    """Algorithm 2 (closed loop) along any plan: the belief the vehicle would actually have."""
+    Sigma = np.empty((problem.horizon + 1, NX, NX))
+    variance_propagation(np.ascontiguousarray(states, float), np.ascontiguousarray(controls, float),
+                         np.ascontiguousarray(problem.cov0, float), np.ascontiguousarray(problem.sigma_w, float),
+                         np.ascontiguousarray(problem.sigma_v, float), problem.meas_floor, problem.dt,
+                         problem.wheelbase, COV_CLOSED, Sigma, np.empty_like(Sigma))
+    return Sigma
+
+
+def state_margins(problem, states, cov, tighten=True):
+    """``g_i(x_k) + Phi^-1(p) sqrt(dg_i Sigma_k dg_i^T)`` for every step and state constraint.
+
+    ``(N+1, nc)``; ``<= 0`` where the chance constraint holds as planned.  Row 0 is the given
+    initial belief.  The speed bound is a hard bound and is not tightened.
+    """
+    verts, nv, pm, mm, mc, mmar = problem.obstacle_arrays()
+    nc = n_state_constraints(nv, mmar)
+    g, dg = np.empty(nc), np.empty((nc, NX))
+    extra, tight = np.empty((nc, 2, 2)), np.empty(nc, dtype=bool)
+    z = problem.z if tighten else 0.0
+    out = np.empty((states.shape[0], nc))
+    for k in range(states.shape[0]):
+        x = np.ascontiguousarray(states[k], float)
+        state_constraints(x, k, verts, nv, pm, mm, mc, mmar, g, dg, extra, tight)
+        for i in range(nc):
+            out[k, i] = g[i] + (tightening(dg[i], np.ascontiguousarray(cov[k]), extra[i], z) if tight[i] else 0.0)
+    return out
+
+
+def control_margins(problem, controls, tighten=True):
+    """``g_j(u_k) + Phi^-1(p) sqrt(Sigma_w,jj)`` for the acceleration and curvature bounds, ``(N, 4)``.
+
+    The bounds hold on the applied ``a + w_a`` and ``kappa(delta) + w_kappa`` (ERRATA item 11), so the
+    curvature margins are in curvature units.
+    """
+    z = problem.z if tighten else 0.0
+    ga, gk = z * np.sqrt(problem.sigma_w[0, 0]), z * np.sqrt(problem.sigma_w[1, 1])
+    a = controls[:, 0]
+    kappa = np.array([curvature(d, problem.wheelbase) for d in controls[:, 1]])
+    (amin, amax), (kmin, kmax) = problem.accel_bounds, problem.curvature_bounds
+    return np.column_stack([a - amax + ga, amin - a + ga, kappa - kmax + gk, kmin - kappa + gk])
+
+
+def plan_margins(problem, plan):
+    """``(chance_margin, control_margin)`` of a plan, the same way for every method.
+
+    chance_margin: max over k = 1..N and the obstacle constraints of ``g + Phi^-1(p) sqrt(dg Sigma dg^T)``
+    with the closed-loop belief covariance (Algorithm 2) along the plan; control_margin: the same for
+    the control chance constraints.  ``<= 0`` means the constraints hold as planned.
+    """
+    cov = closed_loop_covariance(problem, plan.states, plan.controls)
+    sm = state_margins(problem, plan.states, cov)[1:, :-1]  # drop step 0 and the (hard) speed bound
+    chance = float(sm.max()) if sm.size else float("-inf")
+    return chance, float(control_margins(problem, plan.controls).max())
