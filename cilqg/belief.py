@@ -8,7 +8,7 @@ inner loop; that is why the outer loop of Algorithm 1 recomputes it (ERRATA item
 import numpy as np
 from numba import njit
 
-from .linalg import sandwich, spd_inverse, symmetrize
+from .linalg import sandwich, sandwich_noise, spd_inverse, symmetrize
 from .model import NU, NW, NX, dynamics_jacobians, measurement_covariance, measurement_jacobians
 
 COV_NONE = 0    # CILQR: deterministic, Sigma = 0
@@ -20,10 +20,9 @@ COV_OPEN = 2    # Open CILQG: prior only (ERRATA item 4)
 def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
     """`eq:KF_prior`: ``Sigma^p = A Sigma^m A^T + W Sigma_w W^T``."""
     sandwich(A, Sigma_m, out, tmp4)
-    sandwich(W, sigma_w, wsw, tmp42)
-    n = out.shape[0]
-    for i in range(n):
-        for j in range(n):
+    sandwich_noise(W, sigma_w, wsw, tmp42)
+    for i in range(NX):
+        for j in range(NX):
             out[i, j] += wsw[i, j]
 
 
@@ -36,8 +35,7 @@ def kalman_update(Sigma_p, H, R, out, K, scratch):
     Returns False if ``S`` is singular.  ``scratch`` holds six ``(n, n)`` work blocks (``r = n``).
     """
     PHt, S, Sinv, IKH, tmp, krk = scratch
-    n = Sigma_p.shape[0]
-    r = H.shape[0]
+    n = r = NX
     for i in range(n):
         for j in range(r):
             s = 0.0

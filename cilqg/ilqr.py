@@ -13,8 +13,6 @@ import numpy as np
 from numba import njit
 
 from .barrier import constraint_cost
-from .belief import variance_propagation
-from .chance import retighten
 from .model import NU, NX, dynamics, dynamics_jacobians
 
 
@@ -218,54 +216,22 @@ def forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, Xn, Un):
 
 
 @njit(cache=True)
-def tightened_feasibility(X, U, Gg, mg, Ex, tight, u_lo, u_hi, belief, Sc, dSc, gtrial):
-    """Largest tightened constraint value of a candidate plan, with the candidate's own belief.
-
-    The belief covariance depends on the nominal (ERRATA item 3): a faster candidate has a larger
-    covariance.  So the line search re-runs Algorithm 2 along the candidate and re-tightens the
-    (fixed) geometric linearizations ``Gg x + mg`` with it before it calls the candidate strictly
-    feasible.
-    """
-    Sigma0, sigma_w, sigma_v, floor, cov_mode, z, dt, wheelbase = belief
-    variance_propagation(X, U, Sigma0, sigma_w, sigma_v, floor, dt, wheelbase, cov_mode, Sc, dSc)
-    retighten(Gg, Ex, tight, Sc, z, gtrial)
-    cmax = -np.inf
-    for k in range(1, X.shape[0]):
-        for i in range(mg.shape[1]):
-            c = mg[k, i] + gtrial[k, i]
-            for a in range(NX):
-                c += Gg[k, i, a] * X[k, a]
-            cmax = max(cmax, c)
-    for k in range(U.shape[0]):
-        for i in range(NU):
-            cmax = max(cmax, U[k, i] - u_hi[i], u_lo[i] - U[k, i])
-    return cmax
-
-
-@njit(cache=True)
-def line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, cons, u_lo, u_hi,
-                mode, t, delta, weight, belief, max_steps, Xn, Un, Sc, dSc, gtrial):
+def line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi,
+                mode, t, delta, weight, dt, wheelbase, max_steps, Xn, Un):
     """Backtracking on ``alpha = 1, 1/2, ...`` (the paper's ``u_bar := alpha u*``, ERRATA item 15).
 
     A step is accepted when the constraint-augmented cost decreases (Armijo, 1e-4 of the predicted
-    decrease) and, for a plan that was strictly feasible, every tightened constraint stays strictly
-    feasible, checked with the candidate's own belief (``tightened_feasibility``).
-    Returns ``(accepted, J_new, cmax_new, alpha)``; on acceptance ``(Xn, Un)`` hold the new plan.
+    decrease) and, for a plan that was strictly feasible, every linearized tightened constraint stays
+    strictly feasible.  Returns ``(accepted, J_new, cmax_new, alpha)``; on acceptance ``(Xn, Un)``
+    hold the new plan.
     """
-    Gx, mx, gx, Gg, mg, Ex, tight = cons
-    dt, wheelbase = belief[6], belief[7]
     alpha = 1.0
     keep_feasible = mode == 0 and cmax < 0.0
     for _ in range(max_steps):
         forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, Xn, Un)
         Jn, cn = evaluate(Xn, Un, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta, weight)
         predicted = -(alpha * dV1 + alpha * alpha * dV2)
-        if np.isfinite(Jn) and Jn < J - 1e-4 * max(predicted, 0.0):
-            if not keep_feasible:
-                return True, Jn, cn, alpha
-            if cn < 0.0:
-                ct = tightened_feasibility(Xn, Un, Gg, mg, Ex, tight, u_lo, u_hi, belief, Sc, dSc, gtrial)
-                if ct < 0.0:
-                    return True, Jn, max(cn, ct), alpha
+        if np.isfinite(Jn) and Jn < J - 1e-4 * max(predicted, 0.0) and (cn < 0.0 or not keep_feasible):
+            return True, Jn, cn, alpha
         alpha *= 0.5
     return False, J, cmax, 0.0

@@ -63,7 +63,7 @@ def ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi, belief, fs
     at the largest regularization, or after ``max_inner`` iterations.  Returns
     ``(iterations, J, cmax, rho)``; ``(X, U)`` hold the improved plan.
     """
-    kff, Kfb, Xn, Un, Sc, dSc, gtrial = work
+    kff, Kfb, Xn, Un = work
     Gx, mx, gx = cons[0], cons[1], cons[2]
     mode, delta, weight = iset[I_PENALTY], fset[F_DELTA], fset[F_WEIGHT]
     J, cmax = evaluate(X, U, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta, weight)
@@ -78,9 +78,9 @@ def ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi, belief, fs
         t0 = _lap(on, clk, prof, P_BACKWARD, t0)
         accepted = False
         if ok:
-            accepted, Jn, cn, alpha = line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, cons,
-                                                  u_lo, u_hi, mode, t, delta, weight, belief, iset[I_MAX_LS],
-                                                  Xn, Un, Sc, dSc, gtrial)
+            accepted, Jn, cn, alpha = line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, Gx, mx,
+                                                  gx, u_lo, u_hi, mode, t, delta, weight, fset[F_DT],
+                                                  fset[F_WHEELBASE], iset[I_MAX_LS], Xn, Un)
             t0 = _lap(on, clk, prof, P_FORWARD, t0)
         if not accepted:
             rho = max(rho * 10.0, 1e-6)
@@ -120,12 +120,8 @@ def linearize_chance_constraints(X, Sigma, dSigma_dv, z, obstacles, cons):
 
 
 @njit(cache=True)
-def plan_violation(X, U, Sigma, dSigma_dv, z, obstacles, u_lo, u_hi, belief, cons):
-    """Largest tightened constraint value of a plan, linearized at itself (Algorithms 2 and 3)."""
-    Gx, mx, gx = cons[0], cons[1], cons[2]
-    Sigma0, sigma_w, sigma_v, floor, cov_mode, _, dt, wheelbase = belief
-    variance_propagation(X, U, Sigma0, sigma_w, sigma_v, floor, dt, wheelbase, cov_mode, Sigma, dSigma_dv)
-    linearize_chance_constraints(X, Sigma, dSigma_dv, z, obstacles, cons)
+def max_constraint(X, U, Gx, mx, gx, u_lo, u_hi):
+    """Largest linearized, tightened constraint value of a plan (``< 0``: strictly feasible)."""
     cmax = -np.inf
     for k in range(1, X.shape[0]):
         for i in range(mx.shape[1]):
@@ -137,6 +133,18 @@ def plan_violation(X, U, Sigma, dSigma_dv, z, obstacles, u_lo, u_hi, belief, con
         for i in range(NU):
             cmax = max(cmax, U[k, i] - u_hi[i], u_lo[i] - U[k, i])
     return cmax
+
+
+@njit(cache=True)
+def belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons, prof, profile, clk):
+    """Algorithm 2 then Algorithm 3 along the nominal; returns its largest tightened constraint value."""
+    Sigma0, sigma_w, sigma_v, floor, cov_mode, _, dt, wheelbase = belief
+    t0 = _now(clk) if profile else 0.0
+    variance_propagation(X, U, Sigma0, sigma_w, sigma_v, floor, dt, wheelbase, cov_mode, Sigma, dSv)
+    t0 = _lap(profile, clk, prof, P_VARIANCE, t0)
+    linearize_chance_constraints(X, Sigma, dSv, z, obstacles, cons)
+    _lap(profile, clk, prof, P_CHANCE, t0)
+    return max_constraint(X, U, cons[0], cons[1], cons[2], u_lo, u_hi)
 
 
 @njit(cache=True)
@@ -181,25 +189,52 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
     Ex, tight = np.zeros((N + 1, nc, 2, 2)), np.zeros((N + 1, nc), dtype=np.bool_)
     cons = (Gx, mx, gx, Gg, mg, Ex, tight)
     dSv = np.zeros((N + 1, NX, NX))
-    work = (np.zeros((N, NU)), np.zeros((N, NU, NX)), np.empty((N + 1, NX)), np.empty((N, NU)),
-            np.empty((N + 1, NX, NX)), np.empty((N + 1, NX, NX)), np.zeros((N + 1, nc)))
-    Xprev = np.empty((N + 1, NX))
+    work = (np.zeros((N, NU)), np.zeros((N, NU, NX)), np.empty((N + 1, NX)), np.empty((N, NU)))
+    Xprev, Uprev, Utry = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N, NU))
     U[:] = U0
     rollout(x0, U, fset[F_DT], fset[F_WHEELBASE], X)                                         # line 1
     t = fset[F_T0] if mode == BARRIER else 1.0
     rho = fset[F_RHO0]
-    status, outer, inner, J, cmax = STATUS_MAX_ITER, 0, 0, np.inf, np.inf
-    while outer < iset[I_MAX_OUTER]:
+    status, outer, inner, J = STATUS_MAX_ITER, 0, 0, np.inf
+    moved, was_feasible = np.inf, False
+    while True:
+        cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
+                                      prof, profile, clk)                                  # Algorithms 2, 3
+        if mode == BARRIER and was_feasible and cmax >= 0.0:
+            # the plan outgrew its own belief: back off towards the last feasible plan
+            Utry[:] = U
+            beta = 0.5
+            while cmax >= 0.0 and beta > 0.01:
+                for k in range(N):
+                    for i in range(NU):
+                        U[k, i] = Uprev[k, i] + beta * (Utry[k, i] - Uprev[k, i])
+                rollout(x0, U, fset[F_DT], fset[F_WHEELBASE], X)
+                cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
+                                              prof, profile, clk)
+                beta *= 0.5
+            if cmax >= 0.0:
+                U[:] = Uprev
+                X[:] = Xprev
+                cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
+                                              prof, profile, clk)
+            moved = 0.0
+            for k in range(N + 1):
+                for a in range(NX):
+                    moved = max(moved, abs(X[k, a] - Xprev[k, a]))
+        feasible = cmax < 0.0
+        if (mode != BARRIER or (t >= fset[F_TMAX] and feasible)) and moved < fset[F_TOL_X]:
+            status = STATUS_CONVERGED
+            break
+        if outer >= iset[I_MAX_OUTER]:
+            break
+        if outer > 0 and mode == BARRIER and feasible:
+            t = min(t * fset[F_MU], fset[F_TMAX])                                           # t <- mu t
         outer += 1
-        t0 = _now(clk) if profile else 0.0
-        variance_propagation(X, U, Sigma0, sigma_w, sigma_v, fset[F_MEAS_FLOOR], fset[F_DT],   # Algorithm 2
-                             fset[F_WHEELBASE], iset[I_COV_MODE], Sigma, dSv)
-        t0 = _lap(profile, clk, prof, P_VARIANCE, t0)
-        linearize_chance_constraints(X, Sigma, dSv, z, obstacles, cons)                         # Algorithm 3
-        t0 = _lap(profile, clk, prof, P_CHANCE, t0)
+        was_feasible = feasible
         Xprev[:] = X
-        it, J, cmax, rho = ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi,   # inner loop
-                                           belief, fset, iset, t, rho, work, prof, profile, clk)
+        Uprev[:] = U
+        it, J, _, rho = ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi,     # inner loop
+                                        belief, fset, iset, t, rho, work, prof, profile, clk)
         inner += it
         if not np.isfinite(J):
             status = STATUS_NUMERICAL
@@ -208,14 +243,6 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
         for k in range(N + 1):
             for a in range(NX):
                 moved = max(moved, abs(X[k, a] - Xprev[k, a]))
-        if (mode != BARRIER or t >= fset[F_TMAX]) and moved < fset[F_TOL_X]:
-            status = STATUS_CONVERGED
-            break
-        if mode == BARRIER:
-            t = min(t * fset[F_MU], fset[F_TMAX])                                           # t <- mu t
-    t0 = _now(clk) if profile else 0.0
-    cmax = plan_violation(X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons)   # belief along the plan
-    _lap(profile, clk, prof, P_VARIANCE, t0)
     if status != STATUS_NUMERICAL and cmax >= 0.0:
         status = STATUS_INFEASIBLE
     stats[S_STATUS], stats[S_OUTER], stats[S_INNER] = status, outer, inner

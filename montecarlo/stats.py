@@ -1,0 +1,222 @@
+"""Honest statistics for the planner's chance-constraint promise ``Pr(g_i(x_k) <= 0) >= p``.
+
+Every (constraint ``i``, step ``k``) pair is a binomial experiment: over the episodes that reach
+step ``k``, count how often the true state violated constraint ``i``.  The promise is a statement
+about *all* pairs at once, so the per-pair exact (Clopper-Pearson) bounds are Šidák-corrected to
+a family-wise confidence.  All public functions return plain Python types (JSON-serialisable),
+with ``None`` for undefined values, never NaN.
+"""
+import numpy as np
+from scipy.stats import beta, chi2
+
+_SIDES = ("two", "upper", "lower")
+_MAX_SETTLE = 10**9
+
+
+def _num(x):
+    """Plain float, or None when ``x`` is None / not finite."""
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def clopper_pearson(k, n, confidence=0.95, side="two"):
+    """Exact (Clopper-Pearson) binomial interval for ``k`` successes in ``n`` trials.
+
+    With ``a = 1 - confidence`` (two-sided: each tail gets ``a/2``, i.e. ``q = (1+confidence)/2``;
+    one-sided: ``q = confidence``)::
+
+        lower = Beta.ppf(1 - q; k, n - k + 1)   (0 when k = 0)
+        upper = Beta.ppf(q;     k + 1, n - k)   (1 when k = n)
+
+    ``side="upper"`` returns ``(0, upper)``, ``side="lower"`` returns ``(lower, 1)``.  ``n = 0``
+    gives the vacuous ``(0, 1)``.  Scalars in -> floats out; arrays in -> arrays out.
+    """
+    if side not in _SIDES:
+        raise ValueError(f"side must be one of {_SIDES}, got {side!r}")
+    k, n = np.broadcast_arrays(np.asarray(k, float), np.asarray(n, float))
+    q = (1.0 + confidence) / 2.0 if side == "two" else float(confidence)
+    # Safe shape parameters where the closed-form edge applies (avoids NaN from Beta(0, .)).
+    lo = np.where(k > 0, beta.ppf(1.0 - q, np.maximum(k, 1), n - k + 1), 0.0)
+    hi = np.where(k < n, beta.ppf(q, k + 1, np.maximum(n - k, 1)), 1.0)
+    if side == "upper":
+        lo = np.zeros_like(lo)
+    elif side == "lower":
+        hi = np.ones_like(hi)
+    if lo.ndim == 0:
+        return float(lo), float(hi)
+    return lo, hi
+
+
+def sidak(confidence, m):
+    """Per-comparison confidence ``confidence ** (1/m)`` giving family-wise ``confidence`` over
+    ``m`` independent comparisons (``1 - (1 - a)**m = a_fw``).  ``m <= 0`` returns ``confidence``."""
+    return float(confidence) if m <= 0 else float(confidence) ** (1.0 / m)
+
+
+def _settles(r, n, target, c):
+    """True if rate ``r`` at ``n`` trials (count ``round(r*n)``) decides against ``target``:
+    ``U <= target`` when ``r < target``, ``L > target`` when ``r > target``."""
+    k = round(r * n)
+    if r < target:
+        return clopper_pearson(k, n, c, "upper")[1] <= target
+    return clopper_pearson(k, n, c, "lower")[0] > target
+
+
+def _episodes_to_settle(r, target, c):
+    """``n'`` with ``settles(n')`` and not ``settles(n'-1)``: double ``hi`` from 1 until it settles
+    (capped at 10**9, else None), then bisect keeping ``settles(lo) = False``, ``settles(hi) = True``.
+
+    Caveat: the rounding ``round(r*n')`` makes ``settles`` a sawtooth, monotone only in the large,
+    so the boundary found may lie a few percent above the very first (lucky-rounding) ``n'``.
+    """
+    if r == target:
+        return None
+    lo, hi = 0, 1
+    while not _settles(r, hi, target, c):
+        if hi >= _MAX_SETTLE:
+            return None
+        lo, hi = hi, min(2 * hi, _MAX_SETTLE)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if _settles(r, mid, target, c) else (mid, hi)
+    return int(hi)
+
+
+def verdict(counts, n, target, confidence=0.95):
+    """Family-wise test of ``Pr(violation) <= target`` for every pair (entry of ``counts``).
+
+    Over the ``m`` pairs with ``n > 0`` (pairs without trials are not tested), per-pair confidence
+    ``c = confidence**(1/m)``; one-sided CP bounds ``U`` (side="upper") and ``L`` (side="lower")
+    at ``c``.  "holds" if all ``U <= target``; "violated" if some ``L > target``; else
+    "inconclusive" (also when ``m = 0``).  ``worst`` is the index of the largest observed rate
+    (ties: largest ``U``); ``episodes_to_settle`` (only when inconclusive) is the smallest common
+    per-pair ``n'`` at which the worst rate ``r``, counts ``round(r*n')``, would decide.
+    """
+    counts = np.asarray(counts, float)
+    n = np.broadcast_to(np.asarray(n, float), counts.shape)
+    tested = n > 0
+    m = int(tested.sum())
+    c = sidak(confidence, m)
+    out = {"verdict": "inconclusive", "pairs": m, "pair_confidence": c, "worst": None,
+           "worst_rate": None, "worst_upper": None, "worst_lower": None, "episodes_to_settle": None}
+    if m == 0:
+        return out
+    k, nn = counts[tested], n[tested]
+    rate = k / nn
+    upper = clopper_pearson(k, nn, c, "upper")[1]
+    lower = clopper_pearson(k, nn, c, "lower")[0]
+    j = np.lexsort((upper, rate))[-1]          # primary key: rate, tie-break: upper
+    worst = tuple(int(a[j]) for a in np.nonzero(tested))
+    if np.all(upper <= target):
+        out["verdict"] = "holds"
+    elif np.any(lower > target):
+        out["verdict"] = "violated"
+    else:
+        out["episodes_to_settle"] = _episodes_to_settle(float(rate[j]), target, c)
+    out.update(worst=worst, worst_rate=float(rate[j]), worst_upper=float(upper[j]),
+               worst_lower=float(lower[j]))
+    return out
+
+
+def rate_with_interval(k, n, confidence=0.95):
+    """``{"rate": k/n, "lower95", "upper95"}``: two-sided CP interval at ``confidence`` (key names
+    fixed).  All None when ``n = 0``."""
+    if n <= 0:
+        return {"rate": None, "lower95": None, "upper95": None}
+    lo, hi = clopper_pearson(k, n, confidence, "two")
+    return {"rate": float(k) / float(n), "lower95": lo, "upper95": hi}
+
+
+def nees_band(dof, runs, confidence=0.95):
+    """ANEES acceptance band: the mean of ``runs`` independent chi2(dof) samples satisfies
+    ``runs * mean ~ chi2(dof*runs)``, so the band is
+    ``(chi2.ppf((1-c)/2, dof*runs)/runs, chi2.ppf((1+c)/2, dof*runs)/runs)``."""
+    df = dof * runs
+    return (float(chi2.ppf((1 - confidence) / 2, df) / runs),
+            float(chi2.ppf((1 + confidence) / 2, df) / runs))
+
+
+def _masked_mean(x, mask, axis=None):
+    """Mean of ``x`` over ``mask & isfinite(x)``; NaN where nothing is selected."""
+    sel = mask & np.isfinite(x)
+    tot = np.where(sel, x, 0.0).sum(axis=axis)
+    cnt = sel.sum(axis=axis)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return tot / cnt
+
+
+def _fraction(hits, total):
+    """``hits / total`` as a float, None when ``total = 0``."""
+    return float(hits) / float(total) if total > 0 else None
+
+
+def _solve_stats(solve_ms, valid):
+    """Mean, median, 95th/99th percentile and max of the valid solve times (None if empty)."""
+    x = solve_ms[valid & np.isfinite(solve_ms)]
+    if x.size == 0:
+        return {key: None for key in ("mean", "p50", "p95", "p99", "max")}
+    p50, p95, p99 = np.percentile(x, [50, 95, 99])
+    return {"mean": float(x.mean()), "p50": float(p50), "p95": float(p95), "p99": float(p99),
+            "max": float(x.max())}
+
+
+def _per_step(counts, trials, nees, valid, confidence):
+    """Per step ``k``: max-over-constraints rate, the Šidák-corrected (over all tested pairs)
+    one-sided upper bound of that constraint, trials, and the mean NEES."""
+    K, C = counts.shape
+    n = np.broadcast_to(trials[:, None], counts.shape)
+    c = sidak(confidence, int((n > 0).sum()))
+    rate = np.divide(counts, n, out=np.full(counts.shape, np.nan), where=n > 0)
+    upper = clopper_pearson(counts, n, c, "upper")[1]
+    rates, uppers = [None] * K, [None] * K
+    for k in range(K):
+        if trials[k] > 0 and C > 0:
+            i = int(np.lexsort((upper[k], rate[k]))[-1])
+            rates[k], uppers[k] = float(rate[k, i]), float(upper[k, i])
+    return {"violation_rate": rates, "upper95": uppers, "trials": [int(t) for t in trials],
+            "nees_mean": [_num(v) for v in _masked_mean(nees, valid, axis=0)]}
+
+
+def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, solve_ms, p,
+              state_names=None, confidence=0.95):
+    """One method's campaign summary (see the module docstring).  Failed episodes
+    (``episodes_ok = False``) are dropped before anything else; a pair ``(k, i)`` has
+    ``trials[k] = #episodes reaching step k`` and ``counts[k, i] = #those violating i at k``;
+    the verdict tests ``counts/trials`` against ``target = 1 - p`` with family-wise ``confidence``.
+    """
+    ok = np.asarray(episodes_ok, bool)
+    valid = np.asarray(valid, bool)[ok]
+    sv = np.asarray(state_viol, bool)[ok] & valid[:, :, None]
+    cv = np.asarray(control_viol, bool)[ok] & valid[:, :, None]
+    col = np.asarray(collision, bool)[ok] & valid
+    nees = np.asarray(nees, float)[ok]
+    solve_ms = np.asarray(solve_ms, float)[ok]
+    E, K, C = sv.shape
+    names = list(state_names) if state_names is not None else [str(i) for i in range(C)]
+
+    trials = valid.sum(axis=0)                       # (K,)
+    counts = sv.sum(axis=0)                          # (K, C)
+    n_pairs = np.broadcast_to(trials[:, None], counts.shape)
+    vd = verdict(counts, n_pairs, 1.0 - p, confidence)
+    step = {"max_rate": None, "max_rate_upper95": None, "worst_step": None, "worst_constraint": None}
+    if vd["worst"] is not None:
+        k, i = vd["worst"]
+        step = {"max_rate": vd["worst_rate"],
+                "max_rate_upper95": clopper_pearson(counts[k, i], trials[k], confidence, "upper")[1],
+                "worst_step": int(k), "worst_constraint": names[i]}
+        vd["worst"] = [int(k), names[i]]
+
+    n_steps = int(valid.sum())
+    return {
+        "episodes": int(E),
+        "failed_episodes": int((~ok).sum()),
+        "step_violation": step,
+        "episode_violation": rate_with_interval(int(sv.any(axis=(1, 2)).sum()), E, confidence),
+        "time_average_violation": _fraction(sv.any(axis=2).sum(), n_steps),
+        "collision_rate": _fraction(col.any(axis=1).sum(), E),
+        "control_violation_rate": _fraction(cv.any(axis=2).sum(), n_steps),
+        "nees": {"mean": _num(_masked_mean(nees, valid)), "band95": list(nees_band(4, E, confidence)) if E else None},
+        "solve_ms": _solve_stats(solve_ms, valid),
+        "verdict": vd["verdict"],
+        "verdict_detail": vd,
+        "per_step": _per_step(counts, trials, nees, valid, confidence),
+    }

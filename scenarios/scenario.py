@@ -1,0 +1,141 @@
+"""A scenario: everything a planning problem and a closed-loop episode need, as plain data.
+
+The loader (``scenarios.loader``) builds a validated `Scenario` from a TOML file; `Scenario.problem`
+turns it, with a belief and a time, into the planner's `cilqg.problem.Problem`.
+"""
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cilqg.problem import Problem, SolverSettings
+from cilqg.reference import Path
+
+
+@dataclass(frozen=True)
+class Cost:
+    """Weights of `eq:test_cost_function`; position weights act along and across the reference."""
+
+    q_lon: float = 0.0
+    q_lat: float = 1.0
+    q_speed: float = 1.0
+    q_heading: float = 1.0
+    r_accel: float = 1.0
+    r_steer: float = 10.0
+    terminal_scale: float = 2.0
+
+
+@dataclass(frozen=True)
+class StaticObstacle:
+    vertices: np.ndarray  # (V, 2) convex, counter-clockwise
+    margin: float         # eta: safety margin around it [m]
+
+
+@dataclass(frozen=True)
+class MovingObstacle:
+    """An obstacle whose predicted position is ``N(mean_k, Sigma_k)``.
+
+    Mean: the point at arclength ``start + speed * t`` along ``path``.  Covariance after ``tau``
+    seconds of prediction: ``cov0 + tau * cov_rate`` (``cov0`` is the perception uncertainty of the
+    current position, ``cov_rate`` the diffusion of its deviation from the mean path).
+    """
+
+    path: Path
+    speed: float
+    start: float
+    cov0: np.ndarray
+    cov_rate: np.ndarray
+    margin: float
+    length: float = 4.5
+    width: float = 1.8
+
+    def nominal(self, times):
+        """Mean positions ``(len(times), 2)`` and headings of the obstacle's own path."""
+        return self.path.sample(self.start + self.speed * np.asarray(times, dtype=float))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    p: float
+    horizon: int
+    dt: float
+    wheelbase: float
+    vehicle_length: float
+    vehicle_width: float
+    actuator_cov: np.ndarray        # (2, 2) Sigma_w over [w_a, w_kappa]
+    measurement_cov: np.ndarray     # (4, 4) Sigma_v
+    measurement_floor: float
+    initial_mean: np.ndarray        # (4,)
+    initial_cov: np.ndarray         # (4, 4)
+    reference: Path
+    ref_speed: float
+    accel_bounds: np.ndarray        # (2,)
+    curvature_bounds: np.ndarray    # (2,)
+    cost: Cost = field(default_factory=Cost)
+    solver: SolverSettings = field(default_factory=SolverSettings)
+    obstacles: tuple = ()           # StaticObstacle, ...
+    moving_obstacles: tuple = ()    # MovingObstacle, ...
+    episode_steps: int = 60
+    stop_distance: float = float("inf")  # an episode ends once the ego has travelled this far along the reference
+    source: str = ""                # file the scenario came from
+    text: str = ""                  # that file's contents (stored with campaign results)
+
+    # ------------------------------------------------------------------ planner inputs
+    def reference_states(self, s0):
+        """Reference ``(N+1, 4)``: the path point ``ref_speed * k * dt`` ahead of arclength ``s0``."""
+        k = np.arange(self.horizon + 1)
+        pos, heading = self.reference.sample(s0 + self.ref_speed * self.dt * k)
+        ref = np.empty((self.horizon + 1, 4))
+        ref[:, :2] = pos
+        ref[:, 2] = self.ref_speed
+        ref[:, 3] = heading
+        return ref
+
+    def weights(self, ref):
+        """``Q_k`` ``(N+1, 4, 4)``: ``q_lon``/``q_lat`` along/across the reference heading; ``Q_N`` scaled."""
+        c = self.cost
+        h = ref[:, 3]
+        ch, sh = np.cos(h), np.sin(h)
+        Q = np.zeros((len(h), 4, 4))
+        Q[:, 0, 0] = c.q_lon * ch ** 2 + c.q_lat * sh ** 2
+        Q[:, 1, 1] = c.q_lon * sh ** 2 + c.q_lat * ch ** 2
+        Q[:, 0, 1] = Q[:, 1, 0] = (c.q_lon - c.q_lat) * ch * sh
+        Q[:, 2, 2] = c.q_speed
+        Q[:, 3, 3] = c.q_heading
+        Q[-1] *= c.terminal_scale
+        return Q
+
+    def obstacle_prediction(self, t, offsets=None):
+        """Predicted means ``(M, N+1, 2)`` and covariances ``(M, N+1, 2, 2)`` of the moving obstacles.
+
+        ``offsets (M, 2)``: the observed deviation of each obstacle from its mean path at time ``t``
+        (``None``: the unconditional prediction from ``t = 0``, whose covariance has grown since).
+        """
+        M, N = len(self.moving_obstacles), self.horizon
+        mean, cov = np.zeros((M, N + 1, 2)), np.zeros((M, N + 1, 2, 2))
+        tau = self.dt * np.arange(N + 1)
+        for j, ob in enumerate(self.moving_obstacles):
+            pos, _ = ob.nominal(t + tau)
+            mean[j] = pos if offsets is None else pos + offsets[j]
+            elapsed = tau + (t if offsets is None else 0.0)
+            cov[j] = ob.cov0[None] + elapsed[:, None, None] * ob.cov_rate[None]
+        return mean, cov
+
+    def problem(self, mean=None, cov=None, t=0.0, offsets=None):
+        """The planning problem from belief ``(mean, cov)`` (default: the initial belief) at time ``t``."""
+        mean = self.initial_mean if mean is None else np.asarray(mean, dtype=float)
+        cov = self.initial_cov if cov is None else np.asarray(cov, dtype=float)
+        ref = self.reference_states(self.reference.project(mean[:2]))
+        ref[:, 3] += 2 * np.pi * np.round((mean[3] - ref[0, 3]) / (2 * np.pi))  # same turn as the belief
+        mov_mean, mov_cov = self.obstacle_prediction(t, offsets)
+        return Problem(
+            x0=mean.copy(), cov0=cov.copy(), ref=ref, Q=self.weights(ref),
+            R=np.diag([self.cost.r_accel, self.cost.r_steer]), sigma_w=self.actuator_cov,
+            sigma_v=self.measurement_cov, accel_bounds=self.accel_bounds, curvature_bounds=self.curvature_bounds,
+            dt=self.dt, wheelbase=self.wheelbase, p=self.p,
+            polygons=[o.vertices for o in self.obstacles],
+            poly_margin=np.array([o.margin for o in self.obstacles], dtype=float),
+            mov_mean=mov_mean, mov_cov=mov_cov,
+            mov_margin=np.array([o.margin for o in self.moving_obstacles], dtype=float),
+            meas_floor=self.measurement_floor, settings=self.solver)
