@@ -81,18 +81,27 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
         Sigma^m_{k+1} = Joseph update with S = H Sigma^p H^T + V Sigma_v V^T   # eq:KF_measurement
     ``mode`` is COV_CLOSED (with the update), COV_OPEN (prior only) or COV_NONE (Sigma = 0).
 
-    ``dSigma_dv[k]`` is the sensitivity of ``Sigma^m_k`` to the speed ``v_k`` of the nominal at
-    that step through the measurement noise ``R_k = v_k^2 Sigma_v``: at the optimal gain the
-    Joseph form is stationary in ``K``, so ``dSigma^m = K dR K^T = 2 v_k K Sigma_v K^T``.  It is
-    zero without a measurement update.  Returns False if an innovation covariance was singular.
+    ``dSigma_dv[k]`` is the tangent of ``Sigma_k`` along a uniform change of the nominal speed
+    (every ``v_j``, ``j <= k``, moved together): ERRATA item 3's dependence of the belief on the
+    nominal, to first order.  Propagated alongside, with ``A' = dA/dv``, ``W' = dW/dv``::
+
+        dSigma^p = A dSigma^m A^T + A' Sigma^m A^T + A Sigma^m A'^T + W' Sigma_w W^T + W Sigma_w W'^T
+        dSigma^m = (I - K H) dSigma^p (I - K H)^T + K dR K^T,   dR = 2 v Sigma_v
+
+    (at the optimal gain the Joseph form is stationary in ``K``).  Returns False if an innovation
+    covariance was singular.
     """
     N = U.shape[0]
     A, B, W = np.empty((NX, NX)), np.empty((NX, NU)), np.empty((NX, NW))
+    Ae, We = np.empty((NX, NX)), np.empty((NX, NW))
     H, V, R = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX))
-    Sp, K, KS = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX))
-    tmp4, tmp42, wsw = np.empty((NX, NX)), np.empty((NX, NW)), np.empty((NX, NX))
+    Sp, dSp, K = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX))
+    t1, t2, t3 = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NW))
+    xe = np.empty(NX)
     scratch = (np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)),
                np.empty((NX, NX)), np.empty((NX, NX)))
+    IKH = scratch[3]
+    eps = 1e-6
     ok = True
     dSigma_dv[:] = 0.0
     Sigma[:] = 0.0
@@ -101,19 +110,61 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     Sigma[0] = Sigma0
     for k in range(N):
         dynamics_jacobians(X[k], U[k], dt, wheelbase, A, B, W)
-        kalman_prior(Sigma[k], A, W, sigma_w, Sp, tmp4, tmp42, wsw)
+        kalman_prior(Sigma[k], A, W, sigma_w, Sp, t1, t3, t2)
+        xe[:] = X[k]
+        xe[2] += eps
+        dynamics_jacobians(xe, U[k], dt, wheelbase, Ae, B, We)
+        for i in range(NX):
+            for j in range(NX):
+                Ae[i, j] = (Ae[i, j] - A[i, j]) / eps
+            for j in range(NW):
+                We[i, j] = (We[i, j] - W[i, j]) / eps
+        tangent_prior(Sigma[k], dSigma_dv[k], A, Ae, W, We, sigma_w, dSp, t1, t3)
         if mode == COV_OPEN:
             Sigma[k + 1] = Sp
+            dSigma_dv[k + 1] = dSp
             continue
         measurement_jacobians(X[k + 1], H, V)
         measurement_covariance(X[k + 1], sigma_v, meas_floor, R)
         if not kalman_update(Sp, H, R, Sigma[k + 1], K, scratch):
             Sigma[k + 1] = Sp
+            dSigma_dv[k + 1] = dSp
             ok = False
             continue
-        sandwich(K, sigma_v, dSigma_dv[k + 1], KS)
+        sandwich(IKH, dSp, dSigma_dv[k + 1], t1)
+        sandwich(K, sigma_v, t2, t1)
         two_v = 2.0 * X[k + 1, 2]
         for i in range(NX):
             for j in range(NX):
-                dSigma_dv[k + 1, i, j] *= two_v
+                dSigma_dv[k + 1, i, j] += two_v * t2[i, j]
     return ok
+
+
+@njit(cache=True)
+def tangent_prior(S, dS, A, dA, W, dW, sigma_w, out, t1, t3):
+    """``out = A dS A^T + dA S A^T + A S dA^T + dW Sigma_w W^T + W Sigma_w dW^T`` (tangent of eq:KF_prior)."""
+    sandwich(A, dS, out, t1)
+    for i in range(NX):          # t1 = S A^T
+        for j in range(NX):
+            s = 0.0
+            for k in range(NX):
+                s += S[i, k] * A[j, k]
+            t1[i, j] = s
+    for i in range(NX):          # + dA (S A^T) and its transpose
+        for j in range(NX):
+            s = 0.0
+            for k in range(NX):
+                s += dA[i, k] * t1[k, j] + dA[j, k] * t1[k, i]
+            out[i, j] += s
+    for i in range(NX):          # t3 = W Sigma_w
+        for j in range(NW):
+            s = 0.0
+            for k in range(NW):
+                s += W[i, k] * sigma_w[k, j]
+            t3[i, j] = s
+    for i in range(NX):          # + (W Sigma_w) dW^T and its transpose
+        for j in range(NX):
+            s = 0.0
+            for k in range(NW):
+                s += t3[i, k] * dW[j, k] + t3[j, k] * dW[i, k]
+            out[i, j] += s

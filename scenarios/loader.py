@@ -163,7 +163,9 @@ def load(name_or_path):
         if not path.is_file():
             if looks_like_path:
                 raise ScenarioError("scenario", f"no such scenario file {str(path)!r} ({choices})")
-            raise ScenarioError("scenario", f"unknown scenario {name_or_path!r} ({choices})")
+            close = difflib.get_close_matches(name_or_path, names, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise ScenarioError("scenario", f"unknown scenario {name_or_path!r} ({hint}{choices})")
     else:
         raise ScenarioError("scenario", f"expected a name or a path, got {type(name_or_path).__name__} ({choices})")
     try:
@@ -223,7 +225,7 @@ def _build(top, text, source):
     ini.check_keys(["mean", "std", "cov"])
     mean = ini.vector("mean", 4)
     if mean[2] < 0:
-        raise ScenarioError(ini.name("mean"), f"initial speed v = mean[2] must be >= 0, got {mean[2]!r}")
+        raise ScenarioError(ini.name("mean"), f"initial speed v = mean[2] must be >= 0, got {float(mean[2])!r}")
     initial_cov = ini.covariance("std", "cov", 4)
 
     ref = top.table("reference")
@@ -467,7 +469,8 @@ class _Table:
             raise ScenarioError(field, f"expected an {what}, got {len(v)}")
         for i, row in enumerate(v):
             if not isinstance(row, list) or len(row) != cols:
-                got = f"{len(row)} entries" if isinstance(row, list) else _toml_type(row)
+                got = (f"{len(row)} entr{'y' if len(row) == 1 else 'ies'}" if isinstance(row, list)
+                       else _toml_type(row))
                 raise ScenarioError(field, f"row [{i}]: expected {cols} numbers, got {got}")
             for j, x in enumerate(row):
                 self._check_entry(field, f"[{i}][{j}]", x)
@@ -530,7 +533,7 @@ class _Table:
             neg = np.flatnonzero(std < 0)
             if neg.size:
                 raise ScenarioError(self.name(std_key), f"entry [{neg[0]}]: a standard deviation must be >= 0, "
-                                    f"got {std[neg[0]]!r}")
+                                    f"got {float(std[neg[0]])!r}")
             return np.diag(std ** 2)
         C = self.array(cov_key, rows=n, cols=n)
         field = self.name(cov_key)

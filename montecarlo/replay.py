@@ -1,0 +1,243 @@
+"""Replay recorded episodes: where they are, the Rerun viewer, headless screenshots.
+
+The viewer is the ``rerun`` binary shipped in the rerun-sdk wheel (``rerun_cli/rerun``), started
+directly (not through the ``rerun`` Python wrapper script, which leaves its child running when it
+is killed) in its own process group, so that it can be cleaned up as a whole.
+
+Headless screenshots (``rerun --headless ... --screenshot-to FILE.png REC.rrd``) need a Vulkan
+device; on a CPU-only Linux machine Mesa's lavapipe (Debian: ``mesa-vulkan-drivers``) provides one.
+Without it `screenshot` raises `ScreenshotUnavailable` at once (no ICD file) or as soon as the
+binary reports its failure, and never waits longer than its timeout.
+"""
+import argparse
+import glob
+import importlib.util
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from montecarlo.recorders import episode_basename
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+_ICD_DIRS = ("/etc/vulkan/icd.d", "/usr/local/etc/vulkan/icd.d", "/usr/share/vulkan/icd.d",
+             "/usr/local/share/vulkan/icd.d")
+
+
+class ScreenshotUnavailable(RuntimeError):
+    """No screenshot could be taken; ``str(exc)`` is a one-line reason."""
+
+
+class ViewerLaunch:
+    """Result of `open_viewer`: true if the viewer runs; ``reason`` says why not."""
+
+    def __init__(self, ok, reason="", process=None):
+        self.ok, self.reason, self.process = bool(ok), reason, process
+
+    def __bool__(self):
+        return self.ok
+
+    def __repr__(self):
+        return f"ViewerLaunch(ok={self.ok}, reason={self.reason!r})"
+
+
+def episode_paths(run_dir, method, index):
+    """``(rrd_path, mcap_path)`` of episode ``method``/``index`` of a run directory."""
+    base = Path(run_dir) / "episodes" / episode_basename(method, index)
+    return base.with_name(base.name + ".rrd"), base.with_name(base.name + ".mcap")
+
+
+def rerun_binary():
+    """Path of the real viewer binary inside the installed rerun-sdk (``RERUN_CLI_PATH`` overrides)."""
+    env = os.environ.get("RERUN_CLI_PATH")
+    if env:
+        return Path(env) if Path(env).exists() else None
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    root = Path(list(spec.submodule_search_locations)[0])
+    exe = ".exe" if sys.platform.startswith("win") else ""
+    candidates = [root / "Rerun.app" / "Contents" / "MacOS" / "Rerun"] if sys.platform == "darwin" else []
+    candidates.append(root / ("rerun" + exe))
+    for c in candidates:
+        if c.is_file() and os.access(c, os.X_OK):
+            return c
+    return None
+
+
+def vulkan_icd_files():
+    """Vulkan ICD manifests the loader would find (Linux); ``VK_ICD_FILENAMES``/``VK_DRIVER_FILES`` win."""
+    env = os.environ.get("VK_DRIVER_FILES") or os.environ.get("VK_ICD_FILENAMES")
+    if env:
+        return [p for p in env.split(os.pathsep) if p and os.path.isfile(p)]
+    dirs = list(_ICD_DIRS)
+    for base in (os.environ.get("XDG_DATA_DIRS") or "").split(os.pathsep):
+        if base:
+            dirs.append(os.path.join(base, "vulkan", "icd.d"))
+    home = os.environ.get("XDG_DATA_HOME") or os.path.expanduser("~/.local/share")
+    dirs.append(os.path.join(home, "vulkan", "icd.d"))
+    files = []
+    for d in dirs:
+        files += sorted(glob.glob(os.path.join(d, "*.json")))
+    return files
+
+
+def _free_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _kill_group(proc):
+    """SIGKILL the process group of ``proc`` (started with ``start_new_session``) and reap it."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        pass
+
+
+_analytics_done = False
+
+
+def _disable_analytics(binary):
+    global _analytics_done
+    if _analytics_done:
+        return
+    try:
+        subprocess.run([str(binary), "analytics", "disable"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                       timeout=15, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    _analytics_done = True
+
+
+def _failure_reason(output, rc):
+    """One line out of the viewer's output that says why it failed."""
+    lines = [_ANSI.sub("", l).strip() for l in output.splitlines()]
+    lines = [l for l in lines if l]
+    for pat in ("panicked at", "Failed to get render context", "No suitable", "adapter", "Vulkan", "ERROR",
+                "error:", "Error"):
+        for l in lines:
+            if pat in l and "Troubleshooting" not in l:
+                if l.startswith("thread ") and "panicked at" in l:
+                    # "thread 'main' panicked at 'msg'" (older) or "... panicked at file:line:" + message next
+                    i = lines.index(l)
+                    msg = re.search(r"panicked at '([^']*)'", l)
+                    l = msg.group(1) if msg else (lines[i + 1] if i + 1 < len(lines) else l)
+                return f"rerun viewer failed (exit {rc}): {l[:200]}"
+    return f"rerun viewer failed (exit {rc}){': ' + lines[-1][:200] if lines else ''}"
+
+
+def screenshot(rrd_path, png_path, timeout=60, size="1600x900", check_icd=True):
+    """Render ``rrd_path`` with the headless viewer into ``png_path``; returns the PNG's path.
+
+    Raises `ScreenshotUnavailable` (one-line reason) when the binary is missing, no Vulkan device
+    exists, or the viewer fails or does not finish within ``timeout`` seconds (its whole process
+    group is killed).  ``size`` is in logical points; the PNG has the viewer's pixels per point.
+    """
+    rrd_path, png_path = Path(rrd_path), Path(png_path)
+    if not rrd_path.is_file():
+        raise ScreenshotUnavailable(f"no recording at {rrd_path}")
+    binary = rerun_binary()
+    if binary is None:
+        raise ScreenshotUnavailable("rerun viewer binary not found in the installed rerun-sdk (rerun_cli)")
+    if check_icd and sys.platform.startswith("linux") and not vulkan_icd_files():
+        raise ScreenshotUnavailable("no Vulkan driver (no ICD manifest in /usr/share/vulkan/icd.d; "
+                                    "Debian: apt-get install mesa-vulkan-drivers)")
+    _disable_analytics(binary)
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = png_path.with_name(png_path.stem + ".part.png")
+    env = dict(os.environ, RUST_BACKTRACE="0", RUST_LOG=os.environ.get("RUST_LOG", "warn"))
+    deadline = time.monotonic() + timeout
+    attempts = 0
+    while True:
+        attempts += 1
+        cmd = [str(binary), "--headless", "--bind", "127.0.0.1", "--port", str(_free_port()),
+               "--window-size", size, "--screenshot-to", str(tmp), str(rrd_path)]
+        with tempfile.TemporaryFile() as log:
+            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                    start_new_session=True)
+            try:
+                rc = proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _kill_group(proc)
+                tmp.unlink(missing_ok=True)
+                raise ScreenshotUnavailable(f"rerun viewer did not finish within {timeout:g} s (killed)") from None
+            finally:
+                _kill_group(proc)  # whatever it left behind in its group
+            log.seek(0)
+            output = log.read().decode(errors="replace")
+        if rc == 0 and tmp.is_file() and tmp.stat().st_size > 0:
+            os.replace(tmp, png_path)
+            return png_path
+        tmp.unlink(missing_ok=True)
+        if "Address already in use" in output and attempts < 3 and time.monotonic() < deadline:
+            continue  # the free port was taken in between
+        raise ScreenshotUnavailable(_failure_reason(output, rc))
+
+
+def open_viewer(rrd_path, wait=1.5):
+    """Start the Rerun viewer on ``rrd_path`` (detached); a false `ViewerLaunch` with ``reason`` if it cannot."""
+    rrd_path = Path(rrd_path)
+    if not rrd_path.is_file():
+        return ViewerLaunch(False, f"no recording at {rrd_path}")
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return ViewerLaunch(False, "no display (DISPLAY and WAYLAND_DISPLAY are unset)")
+    binary = rerun_binary()
+    if binary is None:
+        return ViewerLaunch(False, "rerun viewer binary not found in the installed rerun-sdk (rerun_cli)")
+    _disable_analytics(binary)
+    log = tempfile.TemporaryFile()
+    try:
+        proc = subprocess.Popen([str(binary), str(rrd_path)], stdin=subprocess.DEVNULL, stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+    except OSError as exc:
+        log.close()
+        return ViewerLaunch(False, f"cannot start the rerun viewer: {exc}")
+    try:
+        rc = proc.wait(timeout=wait)
+    except subprocess.TimeoutExpired:
+        log.close()
+        return ViewerLaunch(True, "", proc)  # still running: the window is up
+    log.seek(0)
+    output = log.read().decode(errors="replace")
+    log.close()
+    if rc == 0:  # handed the file to an already running viewer
+        return ViewerLaunch(True, "", None)
+    return ViewerLaunch(False, _failure_reason(output, rc))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Replay a recorded episode (Rerun viewer, or a headless screenshot).")
+    ap.add_argument("run_dir")
+    ap.add_argument("method")
+    ap.add_argument("index", type=int)
+    ap.add_argument("--screenshot", metavar="PNG", help="write a headless screenshot instead of opening the viewer")
+    ap.add_argument("--size", default="1600x900")
+    args = ap.parse_args(argv)
+    rrd, mcap = episode_paths(args.run_dir, args.method, args.index)
+    if args.screenshot:
+        try:
+            print(screenshot(rrd, args.screenshot, size=args.size))
+        except ScreenshotUnavailable as exc:
+            print(f"screenshot unavailable: {exc}", file=sys.stderr)
+            return 1
+        return 0
+    res = open_viewer(rrd)
+    if not res:
+        print(f"cannot open the viewer: {res.reason}\n  rerun: {rrd}\n  mcap (Foxglove): {mcap}")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,451 @@
+"""Scenario files: the built-ins, the loader's API and one test per validation rule (no planner solves)."""
+import dataclasses
+import math
+import pathlib
+import pickle
+
+import numpy as np
+import pytest
+
+from cilqg.geometry import is_convex_ccw, polygon_area
+from cilqg.problem import Problem, SolverSettings
+from cilqg.reference import Path
+from scenarios import loader
+from scenarios.loader import BUILTIN_DIR, ScenarioError, builtin_names, load, loads
+from scenarios.scenario import Cost, Scenario
+
+BUILTINS = ["curved-static", "dynamic", "two-static"]
+
+# A valid scenario using every section; each case below breaks exactly one field of it.
+BASE = """\
+name = "base"
+description = "test scenario"
+p = 0.98
+horizon = 20
+dt = 0.2
+
+[vehicle]
+wheelbase = 2.5
+length = 4.0
+width = 1.8
+
+[noise]
+actuator_std = [0.3, 0.02]
+measurement_std = [0.1, 0.1, 0.05, 0.02]
+measurement_floor = 1e-6
+
+[initial]
+mean = [0.0, 0.0, 6.0, 0.0]
+std = [0.1, 0.1, 0.1, 0.01]
+
+[reference]
+speed = 6.0
+points = [[0.0, 0.0], [200.0, 0.0]]
+
+[bounds]
+accel = [-4.0, 2.0]
+curvature = [-0.2, 0.2]
+
+[cost]
+q_lat = 1.0
+r_accel = 1.0
+
+[solver]
+t0 = 1.0
+mu = 8.0
+t_max = 1000.0
+max_outer = 12
+
+[[obstacles]]
+vertices = [[25.0, 2.2], [31.0, 2.2], [31.0, 6.0], [25.0, 6.0]]
+margin = 1.0
+
+[[obstacles]]
+box = { center = [28.0, -3.4], length = 6.0, width = 5.2, heading_deg = 0.0 }
+margin = 1.0
+
+[[moving_obstacles]]
+path = [[0.0, 10.0], [100.0, 10.0]]
+speed = 4.0
+start = 0.0
+cov0_std = [0.2, 0.2]
+cov_rate_std = [0.3, 0.3]
+margin = 3.0
+
+[episode]
+steps = 60
+stop_distance = 80.0
+"""
+
+ARC = "arc = { center = [0.0, 30.0], radius = 30.0, start_deg = -90.0, end_deg = 0.0, lead_in = 10.0, lead_out = 40.0 }"
+POINTS = "points = [[0.0, 0.0], [200.0, 0.0]]"
+VERTS0 = "vertices = [[25.0, 2.2], [31.0, 2.2], [31.0, 6.0], [25.0, 6.0]]"
+BOX1 = "box = { center = [28.0, -3.4], length = 6.0, width = 5.2, heading_deg = 0.0 }"
+
+
+def mutate(*pairs, text=BASE):
+    """``text`` with each ``(old, new)`` replaced; ``old`` must occur exactly once."""
+    for old, new in pairs:
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    return text
+
+
+def assert_same(a, b, path="scenario", skip=()):
+    """Field-by-field equality of scenarios (numpy arrays compared exactly)."""
+    if dataclasses.is_dataclass(a):
+        assert type(a) is type(b), path
+        for f in dataclasses.fields(a):
+            if f.name not in skip:
+                assert_same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{path}[{i}]")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, path
+        np.testing.assert_array_equal(a, b, err_msg=path)
+    else:
+        assert type(a) is type(b) and a == b, (path, a, b)
+
+
+def field_of(text):
+    with pytest.raises(ScenarioError) as info:
+        loads(text)
+    return info.value
+
+
+# ----------------------------------------------------------------------------- built-ins and API
+def test_builtin_names():
+    assert builtin_names() == BUILTINS
+    assert BUILTIN_DIR == pathlib.Path(loader.__file__).resolve().parent
+    assert all((BUILTIN_DIR / f"{n}.toml").is_file() for n in BUILTINS)
+
+
+@pytest.mark.parametrize("name", BUILTINS)
+def test_builtin_loads_and_builds_a_problem(name):
+    sc = load(name)
+    assert isinstance(sc, Scenario) and sc.name == name
+    assert sc.source == str(BUILTIN_DIR / f"{name}.toml")
+    assert sc.text == (BUILTIN_DIR / f"{name}.toml").read_text()
+    for arr, shape in [(sc.actuator_cov, (2, 2)), (sc.measurement_cov, (4, 4)), (sc.initial_mean, (4,)),
+                       (sc.initial_cov, (4, 4)), (sc.accel_bounds, (2,)), (sc.curvature_bounds, (2,))]:
+        assert isinstance(arr, np.ndarray) and arr.dtype == float and arr.shape == shape
+    assert isinstance(sc.reference, Path)
+    for ob in sc.obstacles:
+        assert is_convex_ccw(ob.vertices)
+    pr = sc.problem()
+    assert isinstance(pr, Problem) and pr.horizon == sc.horizon
+    assert pr.mov_mean.shape == (len(sc.moving_obstacles), sc.horizon + 1, 2)
+
+
+def test_builtin_values():
+    two = load("two-static")
+    assert (two.p, two.horizon, two.dt, two.episode_steps, two.stop_distance) == (0.98, 50, 0.2, 60, 80.0)
+    np.testing.assert_allclose(two.actuator_cov, np.diag([0.3, 0.02]) ** 2)
+    np.testing.assert_allclose(two.obstacles[1].vertices.min(axis=0), [25.0, -6.0])
+    np.testing.assert_allclose(two.obstacles[1].vertices.max(axis=0), [31.0, -0.8])
+    assert two.cost == Cost() and two.solver == SolverSettings()
+
+    cur = load("curved-static")
+    pts = cur.reference.points
+    np.testing.assert_allclose(pts[0], [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(pts[-1], [30.0, 60.0], atol=1e-12)
+    on_arc = pts[1:-1]
+    np.testing.assert_allclose(np.hypot(*(on_arc - [10.0, 20.0]).T), 20.0, atol=1e-9)
+    assert cur.reference.length == pytest.approx(10 + 20 * math.pi / 2 + 40, rel=1e-3)
+    _, heading = cur.reference.sample([5.0, 100.0])
+    np.testing.assert_allclose(heading, [0.0, math.pi / 2], atol=1e-12)  # left turn
+    np.testing.assert_allclose(cur.curvature_bounds, [-0.055, 0.055])
+    np.testing.assert_allclose(cur.obstacles[0].vertices.mean(axis=0), [24.0, 6.0])
+
+    dyn = load("dynamic")
+    assert not dyn.obstacles and len(dyn.moving_obstacles) == 1
+    ob = dyn.moving_obstacles[0]
+    assert (ob.speed, ob.start, ob.margin, ob.length, ob.width) == (4.0, 0.0, 3.0, 4.5, 1.8)
+    np.testing.assert_allclose(ob.cov_rate, np.diag([0.09, 0.09]))
+
+
+def test_user_file_loads_like_builtin(tmp_path):
+    for name in BUILTINS:
+        user = tmp_path / f"my-{name}.toml"
+        user.write_text((BUILTIN_DIR / f"{name}.toml").read_text())
+        a, b = load(name), load(user)
+        assert_same(a, b, skip=("source",))
+        assert b.source == str(user) and a.text == b.text
+        assert_same(load(str(user)), b)
+
+
+def test_loads_sets_source_and_text():
+    sc = loads(BASE)
+    assert sc.source == "<string>" and sc.text == BASE
+    assert loads(BASE, source="x.toml").source == "x.toml"
+
+
+def test_std_and_cov_round_trip():
+    def cov_text(std):
+        return "[" + ", ".join("[" + ", ".join(repr(s * s if i == j else 0.0) for j in range(len(std))) + "]"
+                               for i, s in enumerate(std)) + "]"
+
+    text = mutate(("actuator_std = [0.3, 0.02]", f"actuator_cov = {cov_text([0.3, 0.02])}"),
+                  ("measurement_std = [0.1, 0.1, 0.05, 0.02]",
+                   f"measurement_cov = {cov_text([0.1, 0.1, 0.05, 0.02])}"),
+                  ("std = [0.1, 0.1, 0.1, 0.01]", f"cov = {cov_text([0.1, 0.1, 0.1, 0.01])}"),
+                  ("cov0_std = [0.2, 0.2]", f"cov0 = {cov_text([0.2, 0.2])}"),
+                  ("cov_rate_std = [0.3, 0.3]", f"cov_rate = {cov_text([0.3, 0.3])}"))
+    assert "_std" not in text
+    assert_same(loads(BASE), loads(text), skip=("text",))
+
+
+def test_defaults():
+    sc = loads(mutate(("measurement_floor = 1e-6\n", ""), ("[episode]\nsteps = 60\nstop_distance = 80.0\n", ""),
+                      ("[cost]\nq_lat = 1.0\nr_accel = 1.0\n", ""),
+                      ("[solver]\nt0 = 1.0\nmu = 8.0\nt_max = 1000.0\nmax_outer = 12\n", ""),
+                      ('description = "test scenario"\n', "")))
+    assert sc.measurement_floor == 1e-6 and sc.episode_steps == 60 and sc.stop_distance == math.inf
+    assert sc.cost == Cost() and sc.solver == SolverSettings() and sc.description == ""
+    ob = sc.moving_obstacles[0]
+    assert (ob.length, ob.width) == (4.5, 1.8)
+
+
+def test_values_converted():
+    sc = loads(mutate(("dt = 0.2", "dt = 1"), ("max_outer = 12", "max_outer = 7"), ("q_lat = 1.0", "q_lat = 3")))
+    assert type(sc.dt) is float and sc.dt == 1.0
+    assert type(sc.solver.max_outer) is int and sc.solver.max_outer == 7
+    assert type(sc.solver.t_max) is float and type(sc.cost.q_lat) is float and sc.cost.q_lat == 3.0
+    np.testing.assert_allclose(sc.obstacles[1].vertices.min(axis=0), [25.0, -6.0])
+    assert sc.moving_obstacles[0].nominal([0.0, 1.0])[0].tolist() == [[0.0, 10.0], [4.0, 10.0]]
+
+
+def test_clockwise_polygon_accepted():
+    cw = "vertices = [[25.0, 6.0], [31.0, 6.0], [31.0, 2.2], [25.0, 2.2]]"
+    a, b = loads(BASE), loads(mutate((VERTS0, cw)))
+    assert polygon_area(b.obstacles[0].vertices) > 0 and is_convex_ccw(b.obstacles[0].vertices)
+    np.testing.assert_array_equal(a.obstacles[0].vertices, b.obstacles[0].vertices)
+
+
+def test_arc_reference():
+    sc = loads(mutate((POINTS, ARC)))
+    pts = sc.reference.points
+    np.testing.assert_allclose(pts[0], [-10.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(pts[1], [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(pts[-2], [30.0, 30.0], atol=1e-12)
+    np.testing.assert_allclose(pts[-1], [30.0, 70.0], atol=1e-12)
+    # clockwise (right turn), no lead pieces
+    cw = loads(mutate((POINTS, "arc = { center = [0.0, -30.0], radius = 30.0, start_deg = 90.0, end_deg = 0.0 }")))
+    _, h = cw.reference.sample([0.0, cw.reference.length])
+    np.testing.assert_allclose(h, [0.0, -math.pi / 2], atol=0.02)
+    np.testing.assert_allclose(cw.reference.points[[0, -1]], [[0.0, 0.0], [30.0, -30.0]], atol=1e-12)
+
+
+def test_error_str_and_pickle(tmp_path):
+    err = field_of(mutate(("p = 0.98", "p = 1.5")))
+    assert (err.field, str(err)) == ("p", f"p: {err.message}") and "(0.5, 1)" in err.message
+    assert isinstance(err, ValueError)
+    f = tmp_path / "bad.toml"
+    f.write_text(mutate(("p = 0.98", "p = 1.5")))
+    with pytest.raises(ScenarioError) as info:
+        load(f)
+    assert str(info.value) == f"{f}: p: {info.value.message}" and info.value.source == str(f)
+    again = pickle.loads(pickle.dumps(info.value))
+    assert (again.field, again.message, str(again)) == ("p", info.value.message, str(info.value))
+    assert str(ScenarioError("noise.actuator_cov", "bad")) == "noise.actuator_cov: bad"
+
+
+def test_first_bad_field_is_reported():
+    assert field_of(mutate(("dt = 0.2", "dt = -1.0"), ("p = 0.98", "p = 2.0"))).field == "p"
+    assert field_of(mutate(("margin = 3.0", "margin = -3.0"), ("steps = 60", "steps = 0"))).field \
+        == "moving_obstacles[0].margin"
+
+
+def test_unknown_builtin_name_and_missing_file(tmp_path):
+    with pytest.raises(ScenarioError) as info:
+        load("two-statik")
+    assert info.value.field == "scenario"
+    assert all(n in info.value.message for n in BUILTINS) and "did you mean 'two-static'" in info.value.message
+    with pytest.raises(ScenarioError) as info:
+        load(tmp_path / "nope.toml")
+    assert info.value.field == "scenario" and "nope.toml" in info.value.message
+    with pytest.raises(ScenarioError) as info:
+        load(str(tmp_path / "nope.toml"))
+    assert info.value.field == "scenario"
+
+
+def test_toml_syntax_error_line():
+    err = field_of(mutate(("horizon = 20", "horizon = ")))
+    line = BASE.splitlines().index("horizon = 20") + 1
+    assert err.field == "toml" and err.message.startswith(f"line {line},")
+
+
+def test_unknown_key_suggests():
+    err = field_of(mutate(("[noise]", "[nosie]")))
+    assert err.field == "nosie" and "'noise'" in err.message
+
+
+# ----------------------------------------------------------------------------- one case per rule
+# (id, replacements, expected field)
+CASES = [
+    # missing required fields / tables
+    ("missing-name", [('name = "base"\n', "")], "name"),
+    ("missing-dt", [("dt = 0.2\n", "")], "dt"),
+    ("missing-wheelbase", [("wheelbase = 2.5\n", "")], "vehicle.wheelbase"),
+    ("missing-table", [("[bounds]\naccel = [-4.0, 2.0]\ncurvature = [-0.2, 0.2]\n", "")], "bounds"),
+    ("missing-std-and-cov", [("actuator_std = [0.3, 0.02]\n", "")], "noise.actuator_std"),
+    ("missing-points-and-arc", [(POINTS + "\n", "")], "reference.points"),
+    ("missing-obstacle-margin", [(VERTS0 + "\nmargin = 1.0\n", VERTS0 + "\n")], "obstacles[0].margin"),
+    ("missing-moving-speed", [("speed = 4.0\n", "")], "moving_obstacles[0].speed"),
+    ("missing-arc-radius", [(POINTS, ARC.replace("radius = 30.0, ", ""))], "reference.arc.radius"),
+    # unknown keys at every level
+    ("unknown-table", [("[noise]", "[nosie]")], "nosie"),
+    ("unknown-top-key", [("dt = 0.2", "dt = 0.2\nhorizn = 3")], "horizn"),
+    ("unknown-obstacle-key", [(VERTS0 + "\nmargin = 1.0", VERTS0 + "\nmargn = 1.0")], "obstacles[0].margn"),
+    ("unknown-cost-key", [("q_lat = 1.0", "q_latt = 1.0")], "cost.q_latt"),
+    ("unknown-solver-key", [("mu = 8.0", "muu = 8.0")], "solver.muu"),
+    ("unknown-arc-key", [(POINTS, ARC.replace("radius", "radiu"))], "reference.arc.radiu"),
+    ("unknown-box-key", [(BOX1, BOX1.replace("width", "widht"))], "obstacles[1].box.widht"),
+    ("unknown-episode-key", [("steps = 60", "step = 60")], "episode.step"),
+    # wrong types
+    ("string-as-number", [("dt = 0.2", 'dt = "0.2"')], "dt"),
+    ("float-as-int", [("horizon = 20", "horizon = 20.0")], "horizon"),
+    ("float-as-solver-int", [("max_outer = 12", "max_outer = 12.5")], "solver.max_outer"),
+    ("float-as-steps", [("steps = 60", "steps = 60.0")], "episode.steps"),
+    ("number-as-name", [('name = "base"', "name = 3")], "name"),
+    ("scalar-as-vector", [("actuator_std = [0.3, 0.02]", "actuator_std = 0.3")], "noise.actuator_std"),
+    ("string-in-vector", [("mean = [0.0, 0.0, 6.0, 0.0]", 'mean = [0.0, "0", 6.0, 0.0]')], "initial.mean"),
+    ("table-as-number", [("wheelbase = 2.5", "wheelbase = { a = 1 }")], "vehicle.wheelbase"),
+    ("number-as-table", [("[vehicle]\nwheelbase = 2.5\nlength = 4.0\nwidth = 1.8\n", "vehicle = 3\n")],
+     "vehicle"),
+    ("table-not-array-of-tables", [("[[obstacles]]\n" + VERTS0, "[obstacles]\n" + VERTS0),
+                                   ("[[obstacles]]\n" + BOX1 + "\nmargin = 1.0\n", "")], "obstacles"),
+    ("array-of-numbers", [("[[obstacles]]\n" + VERTS0 + "\nmargin = 1.0\n", ""),
+                          ("[[obstacles]]\n" + BOX1 + "\nmargin = 1.0\n", ""),
+                          ('dt = 0.2', 'dt = 0.2\nobstacles = [1, 2]')], "obstacles[0]"),
+    # booleans are not numbers
+    ("bool-dt", [("dt = 0.2", "dt = true")], "dt"),
+    ("bool-p", [("p = 0.98", "p = false")], "p"),
+    ("bool-horizon", [("horizon = 20", "horizon = true")], "horizon"),
+    ("bool-in-std", [("actuator_std = [0.3, 0.02]", "actuator_std = [true, 0.02]")], "noise.actuator_std"),
+    ("bool-margin", [("margin = 3.0", "margin = true")], "moving_obstacles[0].margin"),
+    # NaN / inf
+    ("nan-dt", [("dt = 0.2", "dt = nan")], "dt"),
+    ("inf-p", [("p = 0.98", "p = inf")], "p"),
+    ("inf-length", [("length = 4.0", "length = inf")], "vehicle.length"),
+    ("nan-in-mean", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [nan, 0.0, 6.0, 0.0]")], "initial.mean"),
+    ("inf-in-points", [(POINTS, "points = [[0.0, 0.0], [inf, 0.0]]")], "reference.points"),
+    ("inf-stop-distance", [("stop_distance = 80.0", "stop_distance = inf")], "episode.stop_distance"),
+    ("nan-cost", [("r_accel = 1.0", "r_accel = nan")], "cost.r_accel"),
+    # p out of (0.5, 1)
+    ("p-0.5", [("p = 0.98", "p = 0.5")], "p"),
+    ("p-1.0", [("p = 0.98", "p = 1.0")], "p"),
+    ("p-1.2", [("p = 0.98", "p = 1.2")], "p"),
+    ("p-int-1", [("p = 0.98", "p = 1")], "p"),
+    # other ranges
+    ("horizon-1", [("horizon = 20", "horizon = 1")], "horizon"),
+    ("dt-0", [("dt = 0.2", "dt = 0.0")], "dt"),
+    ("wheelbase-negative", [("wheelbase = 2.5", "wheelbase = -2.5")], "vehicle.wheelbase"),
+    ("floor-negative", [("measurement_floor = 1e-6", "measurement_floor = -1e-6")], "noise.measurement_floor"),
+    ("negative-std", [("actuator_std = [0.3, 0.02]", "actuator_std = [-0.3, 0.02]")], "noise.actuator_std"),
+    ("negative-initial-speed", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [0.0, 0.0, -1.0, 0.0]")], "initial.mean"),
+    ("reference-speed-0", [("speed = 6.0", "speed = 0.0")], "reference.speed"),
+    ("negative-cost", [("r_accel = 1.0", "r_accel = -1.0")], "cost.r_accel"),
+    ("solver-mu-1", [("mu = 8.0", "mu = 1.0")], "solver.mu"),
+    ("solver-int-0", [("max_outer = 12", "max_outer = 0")], "solver.max_outer"),
+    ("solver-t-max-below-t0", [("t_max = 1000.0", "t_max = 0.5")], "solver.t_max"),
+    ("solver-t0-0", [("t0 = 1.0", "t0 = 0.0")], "solver.t0"),
+    ("negative-margin", [(VERTS0 + "\nmargin = 1.0", VERTS0 + "\nmargin = -1.0")], "obstacles[0].margin"),
+    ("moving-negative-speed", [("speed = 4.0", "speed = -4.0")], "moving_obstacles[0].speed"),
+    ("moving-negative-start", [("start = 0.0", "start = -1.0")], "moving_obstacles[0].start"),
+    ("moving-length-0", [("margin = 3.0", "margin = 3.0\nlength = 0.0")], "moving_obstacles[0].length"),
+    ("steps-0", [("steps = 60", "steps = 0")], "episode.steps"),
+    ("stop-distance-0", [("stop_distance = 80.0", "stop_distance = 0.0")], "episode.stop_distance"),
+    ("box-length-0", [(BOX1, BOX1.replace("length = 6.0", "length = 0.0"))], "obstacles[1].box.length"),
+    # covariances: symmetric, PSD
+    ("non-symmetric-cov", [("actuator_std = [0.3, 0.02]", "actuator_cov = [[0.09, 0.001], [0.0, 0.0004]]")],
+     "noise.actuator_cov"),
+    ("non-symmetric-initial", [("std = [0.1, 0.1, 0.1, 0.01]",
+                                "cov = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0.1, 1.0]]")],
+     "initial.cov"),
+    ("non-psd-cov", [("actuator_std = [0.3, 0.02]", "actuator_cov = [[1.0, 2.0], [2.0, 1.0]]")],
+     "noise.actuator_cov"),
+    ("non-psd-diagonal", [("measurement_std = [0.1, 0.1, 0.05, 0.02]",
+                           "measurement_cov = [[0.01, 0, 0, 0], [0, 0.01, 0, 0], [0, 0, -0.1, 0], [0, 0, 0, 1]]")],
+     "noise.measurement_cov"),
+    ("non-psd-rate", [("cov_rate_std = [0.3, 0.3]", "cov_rate = [[0.1, 0.2], [0.2, 0.1]]")],
+     "moving_obstacles[0].cov_rate"),
+    # shapes
+    ("std-length-3", [("actuator_std = [0.3, 0.02]", "actuator_std = [0.3, 0.02, 0.1]")], "noise.actuator_std"),
+    ("cov-3x3", [("actuator_std = [0.3, 0.02]", "actuator_cov = [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]")],
+     "noise.actuator_cov"),
+    ("cov-ragged", [("actuator_std = [0.3, 0.02]", "actuator_cov = [[1.0, 0.0], [0.0]]")], "noise.actuator_cov"),
+    ("measurement-std-3", [("measurement_std = [0.1, 0.1, 0.05, 0.02]", "measurement_std = [0.1, 0.1, 0.05]")],
+     "noise.measurement_std"),
+    ("mean-length-3", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [0.0, 0.0, 6.0]")], "initial.mean"),
+    ("points-one", [(POINTS, "points = [[0.0, 0.0]]")], "reference.points"),
+    ("points-3-columns", [(POINTS, "points = [[0.0, 0.0, 0.0], [200.0, 0.0, 0.0]]")], "reference.points"),
+    ("points-repeated", [(POINTS, "points = [[0.0, 0.0], [0.0, 0.0], [200.0, 0.0]]")], "reference.points"),
+    ("path-flat", [("path = [[0.0, 10.0], [100.0, 10.0]]", "path = [0.0, 10.0, 100.0, 10.0]")],
+     "moving_obstacles[0].path"),
+    ("vertex-3-entries", [(VERTS0, "vertices = [[25.0, 2.2, 0.0], [31.0, 2.2], [31.0, 6.0]]")],
+     "obstacles[0].vertices"),
+    ("bounds-length-3", [("accel = [-4.0, 2.0]", "accel = [-4.0, 0.0, 2.0]")], "bounds.accel"),
+    ("box-center-1", [(BOX1, BOX1.replace("[28.0, -3.4]", "[28.0]"))], "obstacles[1].box.center"),
+    # exactly one of each alternative
+    ("both-actuator", [("actuator_std = [0.3, 0.02]",
+                        "actuator_std = [0.3, 0.02]\nactuator_cov = [[0.09, 0.0], [0.0, 0.0004]]")],
+     "noise.actuator_cov"),
+    ("both-initial", [("std = [0.1, 0.1, 0.1, 0.01]", "std = [0.1, 0.1, 0.1, 0.01]\n"
+                       "cov = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]")], "initial.cov"),
+    ("both-cov0", [("cov0_std = [0.2, 0.2]", "cov0_std = [0.2, 0.2]\ncov0 = [[0.04, 0.0], [0.0, 0.04]]")],
+     "moving_obstacles[0].cov0"),
+    ("both-points-arc", [(POINTS, POINTS + "\n" + ARC)], "reference.arc"),
+    ("both-vertices-box", [(BOX1, BOX1 + "\n" + VERTS0)], "obstacles[1].box"),
+    # polygons
+    ("non-convex", [(VERTS0, "vertices = [[25.0, 2.2], [31.0, 2.2], [28.0, 3.0], [31.0, 6.0], [25.0, 6.0]]")],
+     "obstacles[0].vertices"),
+    ("self-intersecting", [(VERTS0, "vertices = [[25.0, 2.2], [31.0, 6.0], [31.0, 2.2], [25.0, 7.0]]")],
+     "obstacles[0].vertices"),
+    ("degenerate-collinear", [(VERTS0, "vertices = [[25.0, 2.2], [28.0, 2.2], [31.0, 2.2]]")],
+     "obstacles[0].vertices"),
+    ("degenerate-two-vertices", [(VERTS0, "vertices = [[25.0, 2.2], [31.0, 2.2]]")], "obstacles[0].vertices"),
+    ("degenerate-repeated", [(VERTS0, "vertices = [[25.0, 2.2], [31.0, 2.2], [31.0, 2.2], [31.0, 6.0]]")],
+     "obstacles[0].vertices"),
+    ("degenerate-point", [(VERTS0, "vertices = [[25.0, 2.2], [25.0, 2.2], [25.0, 2.2]]")],
+     "obstacles[0].vertices"),
+    # initial position inside a static obstacle
+    ("initial-inside", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [28.0, 4.0, 6.0, 0.0]")], "initial.mean"),
+    ("initial-inside-box", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [28.0, -3.0, 6.0, 0.0]")], "initial.mean"),
+    # control bounds straddle 0
+    ("accel-positive", [("accel = [-4.0, 2.0]", "accel = [0.5, 2.0]")], "bounds.accel"),
+    ("accel-max-0", [("accel = [-4.0, 2.0]", "accel = [-4.0, 0.0]")], "bounds.accel"),
+    ("accel-swapped", [("accel = [-4.0, 2.0]", "accel = [2.0, -4.0]")], "bounds.accel"),
+    ("curvature-min-0", [("curvature = [-0.2, 0.2]", "curvature = [0.0, 0.2]")], "bounds.curvature"),
+    # arcs
+    ("arc-radius-0", [(POINTS, ARC.replace("radius = 30.0", "radius = 0.0"))], "reference.arc.radius"),
+    ("arc-radius-negative", [(POINTS, ARC.replace("radius = 30.0", "radius = -30.0"))], "reference.arc.radius"),
+    ("arc-radius-string", [(POINTS, ARC.replace("radius = 30.0", 'radius = "30"'))], "reference.arc.radius"),
+    ("arc-empty-sweep", [(POINTS, ARC.replace("end_deg = 0.0", "end_deg = -90.0"))], "reference.arc.end_deg"),
+    ("arc-over-360", [(POINTS, ARC.replace("end_deg = 0.0", "end_deg = 400.0"))], "reference.arc.end_deg"),
+    ("arc-negative-lead-in", [(POINTS, ARC.replace("lead_in = 10.0", "lead_in = -1.0"))], "reference.arc.lead_in"),
+    ("arc-not-table", [(POINTS, "arc = 30.0")], "reference.arc"),
+    # TOML syntax
+    ("toml-syntax", [("horizon = 20", "horizon = ")], "toml"),
+    ("toml-duplicate-key", [("dt = 0.2", "dt = 0.2\ndt = 0.3")], "toml"),
+]
+
+
+@pytest.mark.parametrize("pairs, expected", [pytest.param(p, f, id=i) for i, p, f in CASES])
+def test_validation_rule(pairs, expected):
+    err = field_of(mutate(*pairs))
+    assert err.field == expected, str(err)
+    assert str(err) == f"{expected}: {err.message}" and err.message
+
+
+def test_initial_inside_names_obstacle():
+    err = field_of(mutate(("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [28.0, -3.0, 6.0, 0.0]")))
+    assert "obstacles[1]" in err.message
+
+
+def test_base_is_valid():
+    sc = loads(BASE)
+    assert len(sc.obstacles) == 2 and len(sc.moving_obstacles) == 1
+    assert isinstance(sc.problem(), Problem)
