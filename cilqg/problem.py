@@ -42,15 +42,16 @@ def get_method(name):
 class SolverSettings:
     """Barrier schedule and iteration limits of Algorithm 1."""
 
-    t0: float = 1.0            # initial barrier parameter t
-    mu: float = 8.0            # t <- mu t per outer iteration
+    t0: float = 30.0           # initial barrier parameter t (a cold start)
+    t0_warm: float = 1000.0    # initial t from a strictly feasible warm start (a shifted, converged plan)
+    mu: float = 15.0           # t <- mu t per outer iteration
     t_max: float = 1000.0      # final t: the barrier's duality gap is (number of constraints)/t
     relax_delta: float = 1e-3  # slack below which the log barrier continues as a quadratic
     soft_weight: float = 50.0  # GBSP: weight of the soft penalty w max(0, c)^2
-    tol_inner: float = 1e-4    # inner loop: stop when the relative cost decrease is below this
-    tol_x: float = 1e-2        # outer loop: converged when the plan moved less than this [state units]
+    tol_inner: float = 1e-2    # inner loop: stop when the relative cost decrease is below this
+    tol_x: float = 5e-2        # outer loop: converged when the plan moved less than this [state units]
     max_outer: int = 12
-    max_inner: int = 30
+    max_inner: int = 8
     max_line_search: int = 12
     rho0: float = 1e-6
     rho_max: float = 1e6
@@ -85,6 +86,7 @@ class Problem:
         if self.mov_mean is None:
             self.mov_mean = np.zeros((0, N + 1, 2))
             self.mov_cov = np.zeros((0, N + 1, 2, 2))
+        self._z = float(norm.ppf(self.p))
         vmax = max([len(p) for p in self.polygons], default=3)
         self._verts = np.zeros((len(self.polygons), vmax, 2))
         self._nv = np.zeros(len(self.polygons), dtype=np.int64)
@@ -99,7 +101,7 @@ class Problem:
     @property
     def z(self):
         """``Phi^-1(p)``, the tightening factor of `eq:calculate-gamma`."""
-        return float(norm.ppf(self.p))
+        return self._z
 
     def obstacle_arrays(self):
         return (self._verts, self._nv, np.asarray(self.poly_margin, float), np.ascontiguousarray(self.mov_mean),
@@ -140,12 +142,13 @@ def shift(controls):
     return np.concatenate([controls[1:], controls[-1:]], axis=0)
 
 
-def _settings_vectors(problem, method):
+def _settings_vectors(problem, method, warm=False):
     s = problem.settings
     fset = np.zeros(_k.N_FSET)
     fset[_k.F_DT], fset[_k.F_WHEELBASE] = problem.dt, problem.wheelbase
     fset[_k.F_Z] = problem.z if method.tighten else 0.0
     fset[_k.F_T0], fset[_k.F_MU], fset[_k.F_TMAX] = s.t0, s.mu, s.t_max
+    fset[_k.F_T0_FEASIBLE] = s.t0_warm if warm else s.t0
     fset[_k.F_DELTA], fset[_k.F_WEIGHT] = s.relax_delta, s.soft_weight
     fset[_k.F_TOL_INNER], fset[_k.F_TOL_X] = s.tol_inner, s.tol_x
     fset[_k.F_RHO0], fset[_k.F_RHO_MAX], fset[_k.F_MEAS_FLOOR] = s.rho0, s.rho_max, problem.meas_floor
@@ -172,7 +175,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False):
     m = get_method(method) if isinstance(method, str) else method
     N = problem.horizon
     U0 = np.zeros((N, NU)) if warm_start is None else np.ascontiguousarray(warm_start, dtype=float)
-    fset, iset = _settings_vectors(problem, m)
+    fset, iset = _settings_vectors(problem, m, warm=warm_start is not None)
     u_lo, u_hi = control_bounds(problem, m)
     X, U = np.empty((N + 1, NX)), np.empty((N, NU))
     Sigma = np.empty((N + 1, NX, NX))

@@ -15,8 +15,8 @@ from .model import NU, NW, NX, dynamics, rollout
 
 # --- solver settings (a float vector and an int vector, so the kernel has a fixed signature)
 F_DT, F_WHEELBASE, F_Z, F_T0, F_MU, F_TMAX, F_DELTA, F_WEIGHT, F_TOL_INNER, F_TOL_X, \
-    F_RHO0, F_RHO_MAX, F_MEAS_FLOOR = range(13)
-N_FSET = 13
+    F_RHO0, F_RHO_MAX, F_MEAS_FLOOR, F_T0_FEASIBLE = range(14)
+N_FSET = 14
 I_MAX_OUTER, I_MAX_INNER, I_MAX_LS, I_COV_MODE, I_PENALTY = range(5)
 N_ISET = 5
 
@@ -222,6 +222,8 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
                 for a in range(NX):
                     moved = max(moved, abs(X[k, a] - Xprev[k, a]))
         feasible = cmax < 0.0
+        if outer == 0 and feasible and mode == BARRIER:
+            t = fset[F_T0_FEASIBLE]  # a strictly feasible warm start resumes the barrier schedule
         if (mode != BARRIER or (t >= fset[F_TMAX] and feasible)) and moved < fset[F_TOL_X]:
             status = STATUS_CONVERGED
             break

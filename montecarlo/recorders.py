@@ -478,18 +478,26 @@ def _bbox(arrays):
 def scene_bounds(scenario, trajectory=None, extra=()):
     """Visual bounds ``(x_range, y_range)`` around obstacles, the reference and the ego trajectory.
 
-    Without ``trajectory`` (at the start of an episode) the reference is taken from the initial
-    position up to ``stop_distance``; with it, only the stretch of reference the ego covered.
+    ``trajectory (n, 2)``: ego positions the view must show (e.g. a finished episode's); the
+    reference is then framed over the stretch the trajectory covers.  Without it (an episode that
+    is still running) the trajectory is predicted: the reference from the initial position for
+    ``episode_steps`` steps at ``ref_speed`` (at most ``stop_distance``), and the moving obstacles'
+    mean paths over the same time.  ``extra``: more point arrays to include.
     """
     ref = scenario.reference
     pts = [offset_polygon(o.vertices, o.margin) for o in scenario.obstacles]
-    s0 = ref.project(np.asarray(scenario.initial_mean, float)[:2])
+    x0 = np.asarray(scenario.initial_mean, float)[:2]
+    s0 = ref.project(x0)
+    pts.append(x0)
     if trajectory is None or not len(trajectory):
-        s1 = s0 + scenario.stop_distance if math.isfinite(scenario.stop_distance) else max(ref.length, s0)
-        pts.append(np.asarray(scenario.initial_mean, float)[:2])
+        duration = scenario.episode_steps * scenario.dt
+        s1 = s0 + min(scenario.stop_distance, 1.1 * scenario.ref_speed * duration + scenario.vehicle_length)
+        times = np.linspace(0.0, duration, 32)
+        pts += [ob.nominal(times)[0] for ob in scenario.moving_obstacles]
     else:
         traj = np.asarray(trajectory, float).reshape(-1, 2)
-        proj = [ref.project(p) for p in traj[np.all(np.isfinite(traj), axis=1)]] or [s0]
+        traj = traj[np.all(np.isfinite(traj), axis=1)]
+        proj = [ref.project(p) for p in traj] or [s0]
         s0, s1 = min(proj), max(proj)
         pts.append(traj)
     if s1 > s0:
@@ -525,21 +533,28 @@ def rerun_blueprint(x_range, y_range):
 
 
 class RerunRecorder(_RecorderBase):
-    """Rerun ``.rrd``: one `rerun.RecordingStream` per episode with a default blueprint."""
+    """Rerun ``.rrd``: one `rerun.RecordingStream` per episode with a default blueprint.
 
-    def __init__(self, path, scenario, method, index, seed_info=None, state_names=None):
+    The blueprint (sent first, as the file sink's default) fixes the scene view's bounds:
+    ``view_points (n, 2)``, when given, are positions it must show (`record_episode` passes the
+    finished episode's trajectory); otherwise they are predicted from the scenario (`scene_bounds`).
+    A blueprint sent again at the end of the stream is not used here: with rerun 0.41 a second,
+    activated blueprint left the headless viewer drawing no temporal data at all.
+    """
+
+    def __init__(self, path, scenario, method, index, seed_info=None, state_names=None, view_points=None):
         super().__init__(path, scenario, method, index, seed_info, state_names)
         import rerun as rr
 
         self._rr = rr
         self.recording_id = recording_id(self.method, self.index, self.seed_info)
         self._trail = []
-        self._extent = []
+        self.view_bounds = scene_bounds(scenario, view_points)
         self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id, default_enabled=True)
         try:
             self._rec.set_log_time_enabled(False)   # no wall-clock timeline: only `step` and `sim_time`
             self._rec.set_log_tick_enabled(False)
-            self._rec.save(str(self._file.part), default_blueprint=rerun_blueprint(*scene_bounds(scenario)))
+            self._rec.save(str(self._file.part), default_blueprint=rerun_blueprint(*self.view_bounds))
             self._rec.send_recording_name(f"{self.method}-{self.index}")
             self._rec.send_property("episode", rr.AnyValues(
                 method=self.method, index=self.index, scenario=scenario.name, seed_info=_seed_json(self.seed_info)))
@@ -590,7 +605,6 @@ class RerunRecorder(_RecorderBase):
         rec.log("world/ego/estimate", self._strips([closed(f["ego_est"])], EGO_EST_RGB, 0.05, 31.0))
         rec.log("world/ego/estimate/ellipse", self._strips([f["ego_est_ellipse"]], EGO_EST_RGB, 0.04, 31.0))
         if f["plan"] is not None:
-            self._extent.append(f["plan"])
             rec.log("world/plan", self._strips([f["plan"]], PLAN_RGB, 0.05, 20.0))
             rec.log("world/plan/ellipses", self._strips(f["plan_ellipses"], PLAN_ELLIPSE_RGB, 0.03, 19.0))
         else:
@@ -598,7 +612,6 @@ class RerunRecorder(_RecorderBase):
         for j, m in enumerate(f["moving"]):
             base = f"world/moving/{j}"
             if m["footprint"] is not None:
-                self._extent.append(m["footprint"])
                 rec.log(base, self._strips([closed(m["footprint"])], MOVING_RGB, 0.08, 28.0))
             if m["mean"] is not None:
                 rec.log(f"{base}/prediction", self._strips([m["mean"]], MOVING_PRED_RGB, 0.04, 21.0))
@@ -624,9 +637,6 @@ class RerunRecorder(_RecorderBase):
         rec.flush()  # blocks until the file sink has the step: a crash loses at most this step
 
     def _finish(self):
-        # the final default blueprint frames what actually happened (the first one only knew the scenario)
-        bounds = scene_bounds(self.scenario, np.array(self._trail) if self._trail else None, self._extent[-200:])
-        self._rec.send_blueprint(rerun_blueprint(*bounds), make_active=True, make_default=True)
         self._rec.flush()
         self._rec.disconnect()  # finishes the file sink (footer)
         self._rec = None
@@ -648,6 +658,18 @@ def episode_basename(method, index):
     return f"{method}-{int(index)}"
 
 
+def episode_view_points(result):
+    """Positions the scene view of a finished episode must show: the ego's path, its last plan and
+    the moving obstacles it met."""
+    pts = [np.asarray(s.true_state, float)[:2] for s in result.steps]
+    if result.steps and result.steps[-1].plan_states is not None:
+        pts += list(np.asarray(result.steps[-1].plan_states, float)[:, :2])
+    for s in result.steps:
+        if s.obstacle_true is not None:
+            pts += list(np.asarray(s.obstacle_true, float).reshape(-1, 2))
+    return np.array(pts).reshape(-1, 2) if pts else None
+
+
 def record_episode(dir, scenario, result, formats=("mcap", "rrd"), seed_info=None):
     """Write ``DIR/episodes/<method>-<index>.<fmt>`` for a finished `EpisodeResult`; returns ``{fmt: path}``."""
     out = {}
@@ -656,8 +678,9 @@ def record_episode(dir, scenario, result, formats=("mcap", "rrd"), seed_info=Non
     for fmt in formats:
         if fmt not in RECORDERS:
             raise ValueError(f"unknown recording format {fmt!r} (known: {', '.join(RECORDERS)})")
+        kw = {"view_points": episode_view_points(result)} if fmt == "rrd" else {}
         rec = RECORDERS[fmt](base.with_name(base.name + "." + fmt), scenario, result.method, result.index, seed,
-                             state_names=[n for n in result.state_names if n != "speed"] or None)
+                             state_names=[n for n in result.state_names if n != "speed"] or None, **kw)
         with rec:
             for s in result.steps:
                 rec.step(s)

@@ -93,6 +93,18 @@ def _free_port():
         return s.getsockname()[1]
 
 
+def _wait_unreaped(proc, timeout):
+    """Wait for ``proc`` to exit without reaping it (its pid, hence its group id, stays reserved)."""
+    if not hasattr(os, "waitid"):
+        proc.wait(timeout=timeout)
+        return
+    end = time.monotonic() + timeout
+    while os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is None:
+        if time.monotonic() > end:
+            raise subprocess.TimeoutExpired(proc.args, timeout)
+        time.sleep(0.02)
+
+
 def _kill_group(proc):
     """SIGKILL the process group of ``proc`` (started with ``start_new_session``) and reap it."""
     try:
@@ -167,13 +179,16 @@ def screenshot(rrd_path, png_path, timeout=60, size="1600x900", check_icd=True):
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                                     start_new_session=True)
             try:
-                rc = proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                _wait_unreaped(proc, max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 _kill_group(proc)
                 tmp.unlink(missing_ok=True)
                 raise ScreenshotUnavailable(f"rerun viewer did not finish within {timeout:g} s (killed)") from None
-            finally:
-                _kill_group(proc)  # whatever it left behind in its group
+            except BaseException:
+                _kill_group(proc)
+                raise
+            _kill_group(proc)  # whatever it left behind in its group; reaps the leader
+            rc = proc.returncode
             log.seek(0)
             output = log.read().decode(errors="replace")
         if rc == 0 and tmp.is_file() and tmp.stat().st_size > 0:

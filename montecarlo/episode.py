@@ -1,0 +1,97 @@
+"""One closed-loop, receding-horizon episode: plan from the EKF belief, apply, simulate, measure, filter.
+
+Step ``k`` (``k = 0 .. steps-1``):
+  1. observe the moving obstacles; plan from the EKF belief ``(mean, P)`` at time ``t_k``, warm
+     started from the previous plan shifted by one step;
+  2. apply ``u_k`` with sampled actuator noise to the truth; move the obstacles;
+  3. measure ``y_{k+1} = h(x_{k+1}, m)``; EKF predict with ``u_k``, update with ``y_{k+1}``;
+  4. record step ``k+1``: the true state, the estimate, the control that led there, the true
+     margins of every constraint, collision, NEES, and the planner's statistics of that solve.
+The episode ends after ``scenario.episode_steps`` steps or once the vehicle has travelled
+``scenario.stop_distance`` along the reference.
+
+Planner fallback: a plan whose controls are not finite, or a planner that raises, is replaced by
+the previous plan shifted by one step (or, on the first step, by full braking with straight
+wheels); the step records ``fallback = True`` and status ``fallback``.  A plan the planner reports
+``infeasible`` is its least-violating plan and is applied as it is (status recorded).
+"""
+import time
+import traceback
+
+import numpy as np
+
+from cilqg.problem import shift, solve
+from .estimator import BicycleEKF, nees
+from .records import EPISODE_ERROR, EpisodeResult, StepRecord
+from . import simulator as sim
+
+
+def _fallback_controls(scenario, previous):
+    if previous is not None:
+        return shift(previous)
+    U = np.zeros((scenario.horizon, 2))
+    U[:, 0] = scenario.accel_bounds[0]
+    return U
+
+
+def run_episode(scenario, method, index, root_seed, on_step=None, keep_plans=True):
+    """Run episode ``index`` of ``method``; never raises: an exception becomes the episode's status."""
+    result = EpisodeResult(method=method, index=int(index),
+                           state_names=tuple([f"obstacle{i}" for i in range(len(scenario.obstacles))]
+                                             + [f"moving{j}" for j in range(len(scenario.moving_obstacles))]))
+    t_start = time.perf_counter()
+    try:
+        _run(scenario, method, index, root_seed, result, on_step, keep_plans)
+    except Exception:  # one episode's failure is recorded, never raised
+        result.status = EPISODE_ERROR
+        result.error = traceback.format_exc()
+    result.elapsed_s = time.perf_counter() - t_start
+    return result
+
+
+def _run(scenario, method, index, root_seed, result, on_step, keep_plans):
+    streams = sim.episode_streams(root_seed, index)
+    world = sim.initial_world(scenario, streams)
+    ekf = BicycleEKF(scenario)
+    s_start = scenario.reference.project(world.x[:2])
+    previous = None
+    for k in range(scenario.episode_steps):
+        offsets = sim.observe_obstacles(scenario, world, streams)
+        problem = scenario.problem(ekf.mean, ekf.P, world.t, offsets)
+        fallback, plan = False, None
+        try:
+            plan = solve(problem, method, warm_start=None if previous is None else shift(previous))
+            controls = plan.controls
+            if not np.all(np.isfinite(controls)) or plan.status == "numerical_failure":
+                raise FloatingPointError(plan.status)
+        except Exception:
+            fallback = True
+            controls = _fallback_controls(scenario, previous)
+        previous = controls
+        u = controls[0].copy()
+        world, applied = sim.advance(scenario, world, u, streams)
+        y = sim.sense(scenario, world, streams)
+        ekf.step(u, y)
+        if not np.all(np.isfinite(world.x)) or not np.all(np.isfinite(ekf.x)):
+            raise FloatingPointError(f"non-finite state at step {k + 1}")
+        obs_pos, _ = sim.obstacle_positions(scenario, world)
+        rec = StepRecord(
+            k=k + 1, t=world.t, true_state=world.x.copy(), estimate=ekf.mean, cov=ekf.P.copy(),
+            control=u, applied=applied,
+            status="fallback" if fallback else plan.status,
+            solve_ms=plan.solve_ms if plan is not None else float("nan"),
+            outer_iterations=plan.outer_iterations if plan is not None else 0,
+            inner_iterations=plan.inner_iterations if plan is not None else 0,
+            state_margins=sim.true_margins(scenario, world),
+            control_margins=sim.control_margins(scenario, applied),
+            collision=sim.collision(scenario, world),
+            nees=nees(world.x, ekf.mean, ekf.P), fallback=fallback,
+        )
+        if keep_plans and plan is not None:
+            rec.plan_states, rec.plan_cov = plan.states, plan.cov
+            rec.obstacle_true, rec.obstacle_mean, rec.obstacle_cov = obs_pos, problem.mov_mean, problem.mov_cov
+        result.steps.append(rec)
+        if on_step is not None:
+            on_step(rec)
+        if scenario.reference.project(world.x[:2]) - s_start >= scenario.stop_distance:
+            break

@@ -1,0 +1,342 @@
+"""Episode recorders (MCAP, Rerun) and the replay helpers, on a small synthetic episode."""
+import json
+import os
+import pickle
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from cilqg.reference import Path as RefPath
+from montecarlo import recorders
+from montecarlo.records import EpisodeResult, StepRecord
+from montecarlo.recorders import McapRecorder, RerunRecorder, record_episode
+from montecarlo.replay import ScreenshotUnavailable, episode_paths, screenshot, vulkan_icd_files
+from scenarios.scenario import MovingObstacle, Scenario, StaticObstacle
+
+N_STEPS = 10
+SEED = {"campaign_seed": 7, "episode_seed": 12345}
+
+
+def box(cx, cy, w, h):
+    return np.array([[cx - w / 2, cy - h / 2], [cx + w / 2, cy - h / 2], [cx + w / 2, cy + h / 2],
+                     [cx - w / 2, cy + h / 2]])
+
+
+def make_scenario(steps=N_STEPS):
+    crossing = MovingObstacle(path=RefPath(np.array([[30.0, -15.0], [30.0, 15.0]])), speed=3.0, start=5.0,
+                              cov0=np.diag([0.05, 0.05]), cov_rate=np.diag([0.1, 0.1]), margin=0.5)
+    return Scenario(
+        name="synthetic", description="two boxes and a crossing car", p=0.95, horizon=8, dt=0.2,
+        wheelbase=2.7, vehicle_length=4.5, vehicle_width=1.8, actuator_cov=np.diag([0.1, 0.001]),
+        measurement_cov=np.diag([0.01, 0.01, 0.01, 0.001]), measurement_floor=1e-4,
+        initial_mean=np.array([0.0, 0.0, 8.0, 0.0]), initial_cov=np.diag([0.1, 0.1, 0.05, 0.01]),
+        reference=RefPath(np.array([[0.0, 0.0], [60.0, 0.0]])), ref_speed=8.0,
+        accel_bounds=np.array([-4.0, 2.0]), curvature_bounds=np.array([-0.2, 0.2]),
+        obstacles=(StaticObstacle(box(15.0, 4.0, 4.0, 3.0), 0.6), StaticObstacle(box(22.0, -4.5, 5.0, 3.0), 0.8)),
+        moving_obstacles=(crossing,), episode_steps=steps)
+
+
+def make_episode(sc, steps=N_STEPS, method="cilqg", index=3):
+    rng = np.random.default_rng(0)
+    N, res = sc.horizon, EpisodeResult(method=method, index=index, state_names=("obstacle0", "obstacle1", "moving0"))
+    x = sc.initial_mean.copy()
+    for k in range(steps):
+        t = k * sc.dt
+        est = x + rng.normal(0.0, 0.05, 4)
+        cov = np.diag([0.1, 0.08, 0.05, 0.01]) * (1.0 + 0.1 * k)
+        cov[0, 1] = cov[1, 0] = 0.02
+        u = np.array([0.3 * np.sin(k), 0.02 * np.cos(k)])
+        applied = np.array([u[0] + 0.01 * k, np.tan(u[1]) / sc.wheelbase])
+        plan = np.array([x + np.array([x[2] * sc.dt * i, 0.3 * np.sin(0.2 * i), 0.0, 0.0]) for i in range(N + 1)])
+        plan_cov = np.array([cov * (1.0 + 0.2 * i) for i in range(N + 1)])
+        offsets = np.array([[0.1 * np.sin(k), 0.0]])
+        mov_mean, mov_cov = sc.obstacle_prediction(t, offsets)
+        res.steps.append(StepRecord(
+            k=k, t=t, true_state=x.copy(), estimate=est, cov=cov, control=u, applied=applied,
+            status="converged" if k % 4 else "max_iterations", solve_ms=10.0 + 1.5 * k,
+            outer_iterations=3 + k % 2, inner_iterations=20 + k, state_margins=np.array([-3.0 + 0.1 * k, -2.0,
+                                                                                          -5.0 + 0.6 * k]),
+            control_margins=np.array([-1.0, -2.0, -0.1 * k, -0.3]), collision=(k == steps - 1), nees=4.0 + 0.1 * k,
+            fallback=(k == 5), plan_states=plan, plan_cov=plan_cov, obstacle_true=mov_mean[:, 0] + 0.05,
+            obstacle_mean=mov_mean, obstacle_cov=mov_cov))
+        x = x + np.array([x[2] * sc.dt, 0.05 * np.sin(0.5 * k), 0.02, 0.01])
+    return res
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return make_scenario()
+
+
+@pytest.fixture(scope="module")
+def episode(scenario):
+    return make_episode(scenario)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory, scenario, episode):
+    d = tmp_path_factory.mktemp("run")
+    return d, record_episode(d, scenario, episode, seed_info=SEED)
+
+
+# --------------------------------------------------------------------------- MCAP
+def read_mcap(path):
+    from mcap.decoder import DecoderFactory as McapDecoderFactory
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    class JsonDecoderFactory(McapDecoderFactory):
+        def decoder_for(self, message_encoding, schema):
+            if message_encoding == "json" and schema is not None and schema.encoding == "jsonschema":
+                return lambda data: json.loads(data)
+            return None
+
+    msgs = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        summary = reader.get_summary()
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
+            msgs.setdefault(channel.topic, []).append((schema, channel, message, decoded))
+    return msgs, metadata, summary
+
+
+def test_paths(written):
+    d, paths = written
+    rrd, mcap = episode_paths(d, "cilqg", 3)
+    assert paths == {"mcap": mcap, "rrd": rrd}
+    assert rrd.is_file() and mcap.is_file()
+    assert not list((d / "episodes").glob("*.part"))
+
+
+def test_mcap_reads_back(written, episode):
+    msgs, metadata, summary = read_mcap(written[1]["mcap"])
+    topics = ("/scene", "/tf", "/state", "/control", "/margins", "/planner")
+    assert sorted(msgs) == sorted(topics)
+    for topic in topics:
+        assert len(msgs[topic]) == N_STEPS, topic
+    assert summary.statistics.message_count == N_STEPS * len(topics)
+    for topic in ("/state", "/control", "/margins", "/planner"):
+        schema, channel = msgs[topic][0][0], msgs[topic][0][1]
+        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        assert json.loads(schema.data)["type"] == "object"
+    for i, s in enumerate(episode.steps):
+        t_ns = round(s.t * 1e9)
+        for topic in topics:
+            assert msgs[topic][i][2].log_time == msgs[topic][i][2].publish_time == t_ns
+        state = msgs["/state"][i][3]
+        assert state == json.loads(msgs["/state"][i][2].data)
+        np.testing.assert_array_equal(state["true_state"], s.true_state)
+        np.testing.assert_array_equal(state["estimate"], s.estimate)
+        np.testing.assert_array_equal(np.array(state["cov"]), s.cov)
+        control = msgs["/control"][i][3]
+        np.testing.assert_array_equal(control["applied"], s.applied)
+        margins = msgs["/margins"][i][3]
+        assert margins["state"] == dict(zip(("obstacle0", "obstacle1", "moving0"), s.state_margins.tolist()))
+        assert margins["control"] == dict(zip(("accel_max", "accel_min", "curvature_max", "curvature_min"),
+                                              s.control_margins.tolist()))
+        planner = msgs["/planner"][i][3]
+        assert planner["solve_ms"] == s.solve_ms and planner["status"] == s.status
+        assert planner["fallback"] == s.fallback and planner["collision"] == s.collision
+        assert (planner["outer_iterations"], planner["inner_iterations"]) == (s.outer_iterations, s.inner_iterations)
+        tf = msgs["/tf"][i][3]
+        assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "ego")
+        assert tf.translation.x == pytest.approx(s.true_state[0]) and tf.translation.y == pytest.approx(s.true_state[1])
+        assert tf.rotation.z == pytest.approx(np.sin(s.true_state[3] / 2))
+        scene = msgs["/scene"][i][3]
+        ents = {e.id: e for e in scene.entities}
+        assert {"static/obstacles", "static/margins", "ego/true", "ego/estimate", "plan", "moving/0"} <= set(ents)
+        assert all(e.frame_id == "world" for e in scene.entities)
+        assert len(ents["static/obstacles"].lines) == 2 and len(ents["static/obstacles"].triangles) == 2
+        true_box = np.array([[p.x, p.y] for p in ents["ego/true"].lines[0].points])
+        np.testing.assert_allclose(true_box.mean(axis=0), s.true_state[:2], atol=1e-9)
+        # estimate footprint + its p-ellipse; plan line + ellipses every few knots (incl. the last)
+        assert len(ents["ego/estimate"].lines) == 2
+        assert len(ents["plan"].lines) == 1 + len(recorders._ellipse_indices(len(s.plan_states), 4))
+    assert metadata["episode"]["method"] == "cilqg" and metadata["episode"]["index"] == "3"
+    assert metadata["episode"]["scenario"] == "synthetic"
+    assert json.loads(metadata["episode"]["seed_info"]) == SEED
+
+
+def test_mcap_margin_polygon_and_ellipse(scenario):
+    ob = scenario.obstacles[0]
+    ring = recorders.offset_polygon(ob.vertices, ob.margin)
+    from cilqg.geometry import signed_distance
+    d = [signed_distance(p, ob.vertices)[0] for p in ring]
+    np.testing.assert_allclose(d, ob.margin, rtol=1e-9)
+    assert recorders.confidence_radius2(0.95) == pytest.approx(5.991464547, rel=1e-8)  # chi2_2 quantile
+
+
+def test_mcap_deterministic(tmp_path, scenario, episode):
+    a = record_episode(tmp_path / "a", scenario, episode, formats=("mcap",), seed_info=SEED)["mcap"]
+    time.sleep(0.05)
+    b = record_episode(tmp_path / "b", scenario, episode, formats=("mcap",), seed_info=SEED)["mcap"]
+    assert a.read_bytes() == b.read_bytes()
+
+
+# --------------------------------------------------------------------------- Rerun
+def rrd_columns(path):
+    """``{entity: [(step, sim_time, values), ...]}`` of the non-static rows, and the static entities."""
+    from rerun.chunk import RrdReader
+
+    rows, static = {}, set()
+    for chunk in RrdReader(path).stream():
+        ent = chunk.entity_path
+        if chunk.is_static:
+            static.add(ent)
+            continue
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        comp = [n for n in names if n.endswith(":scalars")]
+        if not comp:
+            rows.setdefault(ent, []).extend([(s, None, None) for s in rb.column("step").to_pylist()])
+            continue
+        steps = rb.column("step").to_pylist()
+        sim = rb.column("sim_time").to_pylist()
+        vals = rb.column(comp[0]).to_pylist()
+        rows.setdefault(ent, []).extend(zip(steps, sim, vals))
+    return {k: sorted(v, key=lambda r: r[0]) for k, v in rows.items()}, static
+
+
+def test_rrd_reads_back(written, episode):
+    from rerun.chunk import RrdReader
+
+    path = written[1]["rrd"]
+    reader = RrdReader(path)
+    (store,) = reader.recordings()
+    assert store.application_id == "cilqg"
+    assert store.recording_id == recorders.recording_id("cilqg", 3, SEED)
+    assert reader.blueprints(), "a default blueprint is sent with the recording"
+    rows, static = rrd_columns(path)
+    assert {"/world/obstacles", "/world/obstacles/margins", "/world/reference", "/world"} <= static
+    for ent in ("/metrics/speed", "/metrics/curvature", "/metrics/curvature_max", "/metrics/curvature_min",
+                "/metrics/solve_ms", "/metrics/margin/obstacle0", "/metrics/margin/moving0",
+                "/metrics/margin/accel_max", "/state/true", "/world/ego/true", "/world/ego/estimate",
+                "/world/ego/estimate/ellipse", "/world/plan", "/world/plan/ellipses", "/world/moving/0",
+                "/world/moving/0/ellipses"):
+        assert len(rows[ent]) == N_STEPS, ent
+        assert [r[0] for r in rows[ent]] == list(range(N_STEPS)), ent
+    for s, (k, sim, val) in zip(episode.steps, rows["/state/true"]):
+        np.testing.assert_array_equal(val, s.true_state)
+    for s, (k, sim, val) in zip(episode.steps, rows["/metrics/solve_ms"]):
+        assert val == [s.solve_ms]
+    for name, i in (("obstacle0", 0), ("obstacle1", 1), ("moving0", 2)):
+        assert [r[2][0] for r in rows[f"/metrics/margin/{name}"]] == [s.state_margins[i] for s in episode.steps]
+    assert [r[2][0] for r in rows["/metrics/margin/curvature_max"]] == [s.control_margins[2] for s in episode.steps]
+    assert [r[2][0] for r in rows["/metrics/curvature_max"]] == [0.2] * N_STEPS
+    assert [r[2][0] for r in rows["/metrics/speed"]] == [s.true_state[2] for s in episode.steps]
+
+
+# --------------------------------------------------------------------------- atomicity
+@pytest.mark.parametrize("cls", [McapRecorder, RerunRecorder])
+def test_abort_leaves_nothing(tmp_path, scenario, episode, cls):
+    path = tmp_path / ("ep." + ("mcap" if cls is McapRecorder else "rrd"))
+    rec = cls(path, scenario, "cilqg", 0, SEED)
+    for s in episode.steps[:3]:
+        rec.step(s)
+    assert rec.part_path.exists() and not path.exists()
+    rec.abort()
+    assert not path.exists() and not rec.part_path.exists()
+
+    with pytest.raises(ZeroDivisionError):
+        with cls(path, scenario, "cilqg", 1, SEED) as rec:
+            for i, s in enumerate(episode.steps):
+                rec.step(s)
+                if i == 4:
+                    1 / 0
+    assert not path.exists() and not rec.part_path.exists()
+    assert os.listdir(tmp_path) == []
+
+
+def test_killed_recorder_leaves_no_final_file(tmp_path, scenario, episode):
+    data = tmp_path / "episode.pkl"
+    data.write_bytes(pickle.dumps((scenario, episode.steps[:4])))
+    script = textwrap.dedent(f"""
+        import pickle, sys, time
+        from montecarlo.recorders import McapRecorder, RerunRecorder
+        sc, steps = pickle.load(open({str(data)!r}, "rb"))
+        recs = [McapRecorder({str(tmp_path / 'ep.mcap')!r}, sc, "cilqg", 0, {{}}),
+                RerunRecorder({str(tmp_path / 'ep.rrd')!r}, sc, "cilqg", 0, {{}})]
+        for s in steps:
+            for r in recs:
+                r.step(s)
+        print("ready", flush=True)
+        time.sleep(120)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+    finally:
+        proc.kill()  # SIGKILL, mid-episode
+        proc.wait(timeout=30)
+    assert not (tmp_path / "ep.mcap").exists() and not (tmp_path / "ep.rrd").exists()
+    # what was flushed before the kill is still there, in the .part files
+    rows, _ = rrd_columns(tmp_path / "ep.rrd.part")
+    assert [r[0] for r in rows["/metrics/speed"]] == [0, 1, 2, 3]
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Message
+    n = 0
+    try:
+        with open(tmp_path / "ep.mcap.part", "rb") as f:
+            for record in StreamReader(f, skip_magic=False).records:
+                n += isinstance(record, Message)
+    except Exception:
+        pass  # the truncated end of the file
+    assert n == 4 * 6
+
+
+# --------------------------------------------------------------------------- screenshot
+def png_pixels(path):
+    from PIL import Image
+    return np.asarray(Image.open(path).convert("RGB")).astype(int)
+
+
+def count_near(img, rgb, tol=12):
+    return int(np.sum(np.all(np.abs(img - np.array(rgb)) <= tol, axis=-1)))
+
+
+def test_screenshot(written, tmp_path):
+    rrd = written[1]["rrd"]
+    png = tmp_path / "episode.png"
+    if not vulkan_icd_files():
+        t0 = time.monotonic()
+        with pytest.raises(ScreenshotUnavailable):
+            screenshot(rrd, png, timeout=60)
+        assert time.monotonic() - t0 < 20.0
+        return
+    t0 = time.monotonic()
+    screenshot(rrd, png, timeout=60, size="1600x900")
+    elapsed = time.monotonic() - t0
+    assert elapsed < 60.0
+    img = png_pixels(png)
+    assert img.shape[0] >= 900 and img.shape[1] >= 1600
+    assert img.std() > 5.0, "blank screenshot"
+    assert count_near(img, recorders.OBSTACLE_RGB) > 500, "obstacles not drawn"
+    assert count_near(img, recorders.MARGIN_RGB) > 200, "safety margins not drawn"
+    assert count_near(img, recorders.EGO_TRUE_RGB, tol=20) + count_near(img, recorders.COLLISION_RGB, tol=20) > 50
+    assert not (tmp_path / "episode.part.png").exists()
+
+
+def test_screenshot_unavailable_is_quick(written, tmp_path, monkeypatch):
+    """Without a Vulkan driver: refused at once, or the binary's own failure reported (never a hang)."""
+    monkeypatch.setenv("VK_ICD_FILENAMES", str(tmp_path / "missing_icd.json"))
+    monkeypatch.setenv("VK_DRIVER_FILES", str(tmp_path / "missing_icd.json"))
+    for check in (True, False):
+        t0 = time.monotonic()
+        with pytest.raises(ScreenshotUnavailable) as exc:
+            screenshot(written[1]["rrd"], tmp_path / "x.png", timeout=60, check_icd=check)
+        assert time.monotonic() - t0 < 20.0
+        assert "\n" not in str(exc.value) and str(exc.value)
+    assert not list(tmp_path.glob("*.png"))
+
+
+def test_screenshot_timeout_kills(written, tmp_path):
+    t0 = time.monotonic()
+    with pytest.raises(ScreenshotUnavailable, match="did not finish"):
+        screenshot(written[1]["rrd"], tmp_path / "x.png", timeout=0.2, check_icd=False)
+    assert time.monotonic() - t0 < 10.0
+    assert not list(tmp_path.glob("*.png"))
