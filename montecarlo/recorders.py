@@ -542,11 +542,13 @@ class RerunRecorder(_RecorderBase):
     activated blueprint left the headless viewer drawing no temporal data at all.
     """
 
-    def __init__(self, path, scenario, method, index, seed_info=None, state_names=None, view_points=None):
+    def __init__(self, path, scenario, method, index, seed_info=None, state_names=None, view_points=None,
+                 compact=True):
         super().__init__(path, scenario, method, index, seed_info, state_names)
         import rerun as rr
 
         self._rr = rr
+        self.compact = compact
         self.recording_id = recording_id(self.method, self.index, self.seed_info)
         self._trail = []
         self.view_bounds = scene_bounds(scenario, view_points)
@@ -640,6 +642,42 @@ class RerunRecorder(_RecorderBase):
         self._rec.flush()
         self._rec.disconnect()  # finishes the file sink (footer)
         self._rec = None
+        if self.compact:
+            self._compact()
+
+    def _compact(self):
+        """Rewrite ``.part`` with merged chunks (one chunk per entity and step otherwise).
+
+        Flushing every step leaves ~one chunk per entity and step; such a file is ~10x larger and
+        the headless viewer, which screenshots a fixed number of frames after start, may not have
+        ingested it by then.  The rewritten file holds the same rows, properties and blueprint.
+        """
+        import warnings
+
+        from rerun.chunk import OptimizationProfile, RrdReader
+
+        part = self._file.part
+        tmp = part.with_name(part.name + ".compact")
+        rec2 = None
+        try:
+            store = RrdReader(part).stream().collect(optimize=OptimizationProfile.LIVE)
+            rec2 = self._rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id, send_properties=False)
+            rec2.set_log_time_enabled(False)
+            rec2.set_log_tick_enabled(False)
+            rec2.save(str(tmp), default_blueprint=rerun_blueprint(*self.view_bounds))
+            rec2.send_chunks(store)
+            rec2.flush()
+            rec2.disconnect()
+            rec2 = None
+            os.replace(tmp, part)
+        except Exception as exc:  # keep the uncompacted (complete) recording
+            warnings.warn(f"rerun recording {self.path.name} left uncompacted: {exc}", RuntimeWarning)
+            if rec2 is not None:
+                try:
+                    rec2.disconnect()
+                except Exception:
+                    pass
+            tmp.unlink(missing_ok=True)
 
     def _release(self):
         if getattr(self, "_rec", None) is not None:
