@@ -1,6 +1,7 @@
 """The planning problem, the four methods of Sec. V, and the plan a solve returns."""
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.stats import norm
@@ -36,6 +37,12 @@ def get_method(name):
         return METHODS[name]
     except KeyError:
         raise ValueError(f"unknown method {name!r} (choose from {', '.join(METHODS)})") from None
+
+
+@lru_cache(maxsize=64)
+def inverse_normal(p):
+    """``Phi^-1(p)`` (scipy's ``norm.ppf``), cached: a replanning loop asks for the same p every step."""
+    return float(norm.ppf(p))
 
 
 @dataclass(frozen=True)
@@ -86,7 +93,7 @@ class Problem:
         if self.mov_mean is None:
             self.mov_mean = np.zeros((0, N + 1, 2))
             self.mov_cov = np.zeros((0, N + 1, 2, 2))
-        self._z = float(norm.ppf(self.p))
+        self._z = inverse_normal(float(self.p))
         vmax = max([len(p) for p in self.polygons], default=3)
         self._verts = np.zeros((len(self.polygons), vmax, 2))
         self._nv = np.zeros(len(self.polygons), dtype=np.int64)

@@ -197,6 +197,7 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
     rho = fset[F_RHO0]
     status, outer, inner, J = STATUS_MAX_ITER, 0, 0, np.inf
     moved, was_feasible = np.inf, False
+    worst = np.full(4, np.inf)  # the violation of the last outer iterations, to stop a hopeless phase I
     while True:
         cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
                                       prof, profile, clk)                                  # Algorithms 2, 3
@@ -229,6 +230,10 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
             break
         if outer >= iset[I_MAX_OUTER]:
             break
+        if not feasible:
+            worst[outer % 4] = cmax
+            if outer >= 3 and cmax > 0.9 * worst[(outer - 3) % 4]:
+                break  # infeasible and no 10 % progress in three outer iterations: give up
         if outer > 0 and mode == BARRIER and feasible:
             t = min(t * fset[F_MU], fset[F_TMAX])                                           # t <- mu t
         outer += 1
@@ -254,6 +259,20 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
 
 
 @njit(cache=True)
+def braking_violation(x0, Ub, Sigma0, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset):
+    """Largest tightened constraint value of the braking sequence's own plan."""
+    N = Ub.shape[0]
+    nc = obstacles[1].shape[0] + obstacles[5].shape[0] + 1
+    X, S, dS = np.empty((N + 1, NX)), np.empty((N + 1, NX, NX)), np.empty((N + 1, NX, NX))
+    cons = (np.zeros((N + 1, nc, NX)), np.zeros((N + 1, nc)), np.zeros((N + 1, nc)), np.zeros((N + 1, nc, NX)),
+            np.zeros((N + 1, nc)), np.zeros((N + 1, nc, 2, 2)), np.zeros((N + 1, nc), dtype=np.bool_))
+    belief = (Sigma0, sigma_w, sigma_v, fset[F_MEAS_FLOOR], iset[I_COV_MODE], fset[F_Z], fset[F_DT], fset[F_WHEELBASE])
+    rollout(x0, Ub, fset[F_DT], fset[F_WHEELBASE], X)
+    return belief_and_constraints(x0, X, Ub, S, dS, fset[F_Z], obstacles, u_lo, u_hi, belief, cons,
+                                  np.zeros(N_PHASES), False, np.zeros(2, np.int64))
+
+
+@njit(cache=True)
 def plan(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset,
          X, U, Sigma, stats, prof, profile):
     """Algorithm 1 from the warm start, with the documented way out of an infeasible start.
@@ -269,6 +288,8 @@ def plan(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, obstacles, f
         return
     Ub = np.empty_like(U)
     braking_sequence(x0, u_lo, u_hi, fset[F_DT], fset[F_WHEELBASE], Ub)
+    if braking_violation(x0, Ub, Sigma0, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset) >= stats[S_CMAX]:
+        return  # braking is no better a start: keep the least-violating plan found
     Xb, Sb, sb = np.empty_like(X), np.empty_like(Sigma), np.zeros(N_STATS)
     cilqg_algorithm(x0, Sigma0, Ub, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset,
                     Xb, Ub, Sb, sb, prof, profile)

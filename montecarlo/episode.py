@@ -74,7 +74,8 @@ def _run(scenario, method, index, root_seed, result, on_step, keep_plans):
         ekf.step(u, y)
         if not np.all(np.isfinite(world.x)) or not np.all(np.isfinite(ekf.x)):
             raise FloatingPointError(f"non-finite state at step {k + 1}")
-        obs_pos, _ = sim.obstacle_positions(scenario, world)
+        positions = sim.obstacle_positions(scenario, world)
+        margins = sim.true_margins(scenario, world, positions)
         rec = StepRecord(
             k=k + 1, t=world.t, true_state=world.x.copy(), estimate=ekf.mean, cov=ekf.P.copy(),
             control=u, applied=applied,
@@ -82,14 +83,14 @@ def _run(scenario, method, index, root_seed, result, on_step, keep_plans):
             solve_ms=plan.solve_ms if plan is not None else float("nan"),
             outer_iterations=plan.outer_iterations if plan is not None else 0,
             inner_iterations=plan.inner_iterations if plan is not None else 0,
-            state_margins=sim.true_margins(scenario, world),
+            state_margins=margins,
             control_margins=sim.control_margins(scenario, applied),
-            collision=sim.collision(scenario, world),
+            collision=sim.collision(scenario, world, margins, positions),
             nees=nees(world.x, ekf.mean, ekf.P), fallback=fallback,
         )
         if keep_plans and plan is not None:
             rec.plan_states, rec.plan_cov = plan.states, plan.cov
-            rec.obstacle_true, rec.obstacle_mean, rec.obstacle_cov = obs_pos, problem.mov_mean, problem.mov_cov
+            rec.obstacle_true, rec.obstacle_mean, rec.obstacle_cov = positions[0], problem.mov_mean, problem.mov_cov
         result.steps.append(rec)
         if on_step is not None:
             on_step(rec)

@@ -22,6 +22,19 @@ from cilqg.model import NX, curvature, measure, step
 STREAMS = ("initial", "actuator", "sensor", "obstacle")
 
 
+def gaussian(rng, cov):
+    """One draw of ``N(0, cov)`` for a PSD ``cov``: standard normals through a cached square root."""
+    key = cov.tobytes()
+    root = _ROOTS.get(key)
+    if root is None:
+        vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+        root = _ROOTS[key] = vecs * np.sqrt(np.clip(vals, 0.0, None))
+    return root @ rng.standard_normal(cov.shape[0])
+
+
+_ROOTS = {}
+
+
 def episode_streams(root_seed, index):
     """One Generator per noise source for episode ``index``, independent of workers and methods."""
     seq = np.random.SeedSequence(int(root_seed), spawn_key=(int(index),))
@@ -38,17 +51,16 @@ class World:
 
 
 def initial_world(scenario, streams):
-    x = streams["initial"].multivariate_normal(scenario.initial_mean, scenario.initial_cov, method="cholesky")
+    x = scenario.initial_mean + gaussian(streams["initial"], scenario.initial_cov)
     x[2] = max(x[2], 0.0)
-    dev = np.array([streams["obstacle"].multivariate_normal(np.zeros(2), ob.cov0, method="cholesky")
-                    for ob in scenario.moving_obstacles]).reshape(-1, 2)
+    dev = np.array([gaussian(streams["obstacle"], ob.cov0) for ob in scenario.moving_obstacles]).reshape(-1, 2)
     return World(0.0, x, dev)
 
 
 def observe_obstacles(scenario, world, streams):
     """Observed deviations ``(M, 2)`` of the moving obstacles (perception noise ``cov0``)."""
     rng = streams["obstacle"]
-    return np.array([world.deviation[j] + rng.multivariate_normal(np.zeros(2), ob.cov0, method="cholesky")
+    return np.array([world.deviation[j] + gaussian(rng, ob.cov0)
                      for j, ob in enumerate(scenario.moving_obstacles)]).reshape(-1, 2)
 
 
@@ -58,14 +70,13 @@ def advance(scenario, world, u, streams):
     The applied input is ``[a + w_a, kappa(delta) + w_kappa]``.  The vehicle never reverses: the
     acceleration is limited so that the speed ends the step at zero at the lowest.
     """
-    w = streams["actuator"].multivariate_normal(np.zeros(2), scenario.actuator_cov, method="cholesky")
+    w = gaussian(streams["actuator"], scenario.actuator_cov)
     a_eff = max(u[0] + w[0], -world.x[2] / scenario.dt)
     w = np.array([a_eff - u[0], w[1]])
     x = step(world.x, u, w, dt=scenario.dt, wheelbase=scenario.wheelbase)
     x[2] = max(x[2], 0.0)
     rng = streams["obstacle"]
-    dev = np.array([world.deviation[j] + rng.multivariate_normal(np.zeros(2), scenario.dt * ob.cov_rate,
-                                                                  method="cholesky")
+    dev = np.array([world.deviation[j] + gaussian(rng, scenario.dt * ob.cov_rate)
                     for j, ob in enumerate(scenario.moving_obstacles)]).reshape(-1, 2)
     applied = np.array([a_eff, curvature(u[1], scenario.wheelbase) + w[1]])
     return World(world.t + scenario.dt, x, dev), applied
@@ -73,7 +84,7 @@ def advance(scenario, world, u, streams):
 
 def sense(scenario, world, streams):
     """Measurement ``y = h(x, m) = x + v m``, ``m ~ N(0, Sigma_v)`` (ERRATA item 2)."""
-    m = streams["sensor"].multivariate_normal(np.zeros(NX), scenario.measurement_cov, method="cholesky")
+    m = gaussian(streams["sensor"], scenario.measurement_cov)
     return measure(world.x, m)
 
 
@@ -87,13 +98,13 @@ def obstacle_positions(scenario, world):
     return np.array(pos).reshape(-1, 2), np.array(head)
 
 
-def true_margins(scenario, world):
+def true_margins(scenario, world, positions):
     """``g_i(x_true)`` of every state chance constraint (positive = violated), in the planner's order."""
     x = world.x
     grad = np.empty(2)
     out = [ob.margin - polygon_signed_distance(x[0], x[1], ob.vertices, len(ob.vertices), grad)
            for ob in scenario.obstacles]
-    pos, _ = obstacle_positions(scenario, world)
+    pos, _ = positions
     out += [ob.margin - float(np.hypot(*(x[:2] - pos[j]))) for j, ob in enumerate(scenario.moving_obstacles)]
     return np.array(out)
 
@@ -105,12 +116,28 @@ def control_margins(scenario, applied):
     return np.array([a - amax, amin - a, k - kmax, kmin - k])
 
 
-def collision(scenario, world):
-    """True if the vehicle's footprint at its true pose overlaps an obstacle's footprint."""
+def collision(scenario, world, margins, positions):
+    """True if the vehicle's footprint at its true pose overlaps an obstacle's footprint.
+
+    ``margins``/``positions`` are this step's `true_margins` and `obstacle_positions`: an obstacle
+    farther from the reference point than the footprints' circumradii cannot touch it, and only
+    the near ones get the separating-axis test.
+    """
     x = world.x
-    ego = oriented_box(x[0], x[1], x[3], scenario.vehicle_length, scenario.vehicle_width)
-    if any(polygons_overlap(ego, ob.vertices) for ob in scenario.obstacles):
-        return True
-    pos, head = obstacle_positions(scenario, world)
-    return any(polygons_overlap(ego, oriented_box(pos[j, 0], pos[j, 1], head[j], ob.length, ob.width))
-               for j, ob in enumerate(scenario.moving_obstacles))
+    ego_r = 0.5 * np.hypot(scenario.vehicle_length, scenario.vehicle_width)
+    ego = None
+    for i, ob in enumerate(scenario.obstacles):
+        if ob.margin - margins[i] > ego_r:      # signed distance beyond the ego's circumradius
+            continue
+        ego = oriented_box(x[0], x[1], x[3], scenario.vehicle_length, scenario.vehicle_width) if ego is None else ego
+        if polygons_overlap(ego, ob.vertices):
+            return True
+    pos, head = positions
+    n = len(scenario.obstacles)
+    for j, ob in enumerate(scenario.moving_obstacles):
+        if ob.margin - margins[n + j] > ego_r + 0.5 * np.hypot(ob.length, ob.width):
+            continue
+        ego = oriented_box(x[0], x[1], x[3], scenario.vehicle_length, scenario.vehicle_width) if ego is None else ego
+        if polygons_overlap(ego, oriented_box(pos[j, 0], pos[j, 1], head[j], ob.length, ob.width)):
+            return True
+    return False
