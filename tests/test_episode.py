@@ -1,0 +1,124 @@
+"""The closed loop: simulator, EKF in the loop, receding-horizon episode."""
+import numpy as np
+import pytest
+
+from montecarlo import episode as episode_mod
+from montecarlo import simulator as sim
+from montecarlo.episode import run_episode
+from montecarlo.estimator import BicycleEKF, nees
+from montecarlo.stats import nees_band
+from scenarios.loader import load, loads
+
+OPEN_ROAD = """
+name = "open-road"
+p = 0.98
+horizon = 20
+dt = 0.2
+[vehicle]
+wheelbase = 2.5
+length = 4.0
+width = 1.8
+[noise]
+actuator_std = [0.2, 0.01]
+measurement_std = [0.2, 0.2, 0.1, 0.03]
+[initial]
+mean = [0.0, 0.0, 5.0, 0.0]
+std = [0.3, 0.3, 0.2, 0.03]
+[reference]
+speed = 5.0
+points = [[0.0, 0.0], [500.0, 0.0]]
+[bounds]
+accel = [-4.0, 2.0]
+curvature = [-0.2, 0.2]
+[episode]
+steps = 25
+"""
+
+
+def test_seeds_depend_on_the_episode_index_alone():
+    a, b = sim.episode_streams(7, 3), sim.episode_streams(7, 3)
+    for name in sim.STREAMS:
+        assert np.array_equal(a[name].standard_normal(5), b[name].standard_normal(5))
+    c = sim.episode_streams(7, 4)
+    assert not np.array_equal(sim.episode_streams(7, 3)["actuator"].standard_normal(5), c["actuator"].standard_normal(5))
+
+
+def test_episode_is_reproducible_and_methods_share_the_noise():
+    sc = load("two-static")
+    r1 = run_episode(sc, "cilqg", 5, 11, keep_plans=False)
+    r2 = run_episode(sc, "cilqg", 5, 11, keep_plans=False)
+    assert r1.status == "ok" and len(r1.steps) == len(r2.steps)
+    for s1, s2 in zip(r1.steps, r2.steps):
+        assert np.array_equal(s1.true_state, s2.true_state) and np.array_equal(s1.estimate, s2.estimate)
+    other = run_episode(sc, "cilqr", 5, 11, keep_plans=False)
+    # common random numbers: same initial truth, and the same actuator noise on the first step
+    # (the same commanded control at step 0 is not required, so compare the noise, not the state)
+    w_cilqg = r1.steps[0].applied - np.array([r1.steps[0].control[0], 0.0])
+    w_cilqr = other.steps[0].applied - np.array([other.steps[0].control[0], 0.0])
+    assert w_cilqg[0] == pytest.approx(w_cilqr[0], abs=1e-12)
+
+
+def test_vehicle_never_reverses():
+    sc = loads(OPEN_ROAD)
+    streams = sim.episode_streams(0, 0)
+    world = sim.initial_world(sc, streams)
+    for _ in range(40):
+        world, applied = sim.advance(sc, world, np.array([-4.0, 0.0]), streams)
+        assert world.x[2] >= 0.0
+        assert applied[0] >= -4.0 - 10 * np.sqrt(sc.actuator_cov[0, 0])
+    assert world.x[2] == pytest.approx(0.0, abs=1e-12)  # braked to a standstill, not beyond
+
+
+def test_ekf_nees_stays_in_its_band():
+    """A well-posed case (open road, moderate noise): the average NEES over episodes per step is
+    chi-square consistent at nearly every step."""
+    sc = loads(OPEN_ROAD)
+    runs = 40
+    values = np.array([[s.nees for s in run_episode(sc, "cilqg", i, 3, keep_plans=False).steps]
+                       for i in range(runs)])
+    lo, hi = nees_band(4, runs)
+    per_step = values.mean(axis=0)
+    inside = (per_step >= lo) & (per_step <= hi)
+    assert inside.mean() >= 0.85, (per_step, lo, hi)
+    overall_lo, overall_hi = nees_band(4, values.size)
+    assert 0.7 * overall_lo < values.mean() < 1.3 * overall_hi
+
+
+def test_ekf_uses_the_planner_model():
+    sc = loads(OPEN_ROAD)
+    ekf = BicycleEKF(sc)
+    x0 = ekf.mean
+    u = np.array([0.5, 0.02])
+    ekf.step(u, x0)  # a measurement equal to the prediction's start does not matter for the prior
+    from cilqg.model import step
+    assert ekf.x_prior[:, 0] == pytest.approx(step(x0, u, dt=sc.dt, wheelbase=sc.wheelbase))
+    assert nees(x0, x0, np.eye(4)) == 0.0
+
+
+def test_planner_failure_falls_back_and_the_episode_goes_on(monkeypatch):
+    sc = loads(OPEN_ROAD)
+    calls = {"n": 0}
+    real = episode_mod.solve
+
+    def flaky(problem, method, warm_start=None):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise RuntimeError("planner exploded")
+        return real(problem, method, warm_start=warm_start)
+
+    monkeypatch.setattr(episode_mod, "solve", flaky)
+    r = run_episode(sc, "cilqg", 0, 1, keep_plans=False)
+    assert r.status == "ok" and len(r.steps) == sc.episode_steps
+    fallbacks = [s for s in r.steps if s.fallback]
+    assert fallbacks and all(s.status == "fallback" for s in fallbacks)
+
+
+def test_an_error_inside_an_episode_is_its_status(monkeypatch):
+    sc = loads(OPEN_ROAD)
+
+    def broken(*args, **kwargs):
+        raise ValueError("sensor on fire")
+
+    monkeypatch.setattr(sim, "sense", broken)
+    r = run_episode(sc, "cilqg", 0, 1)
+    assert r.status == "error" and "sensor on fire" in r.error and "Traceback" in r.error
