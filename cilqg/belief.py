@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit
 
 from .linalg import sandwich, sandwich_noise, spd_inverse, symmetrize
-from .model import NU, NW, NX, dynamics_jacobians, measurement_covariance, measurement_jacobians
+from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed, speed_jacobians
 
 COV_NONE = 0    # CILQR: deterministic, Sigma = 0
 COV_CLOSED = 1  # CILQG, GBSP: prior and measurement update
@@ -72,6 +72,63 @@ def kalman_update(Sigma_p, H, R, out, K, scratch):
 
 
 @njit(cache=True)
+def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
+    """`kalman_update` for ``H = I``, the measurement model of `model.measurement_jacobians`.
+
+    ``S = Sigma^p + R``, ``K = Sigma^p S^-1``, ``Sigma^m = (I - K) Sigma^p (I - K)^T + K R K^T``;
+    ``K`` and ``IKH = I - K`` receive the gain.  The same arithmetic as `kalman_update` with
+    ``H = I`` (its products with the ones and zeros of ``H`` are exact), without them.
+    """
+    for i in range(NX):
+        for j in range(NX):
+            S[i, j] = R[i, j] + Sigma_p[i, j]
+    if not spd_inverse(S, Sinv, tmp):
+        return False
+    for i in range(NX):
+        for j in range(NX):
+            s = 0.0
+            for k in range(NX):
+                s += Sigma_p[i, k] * Sinv[k, j]
+            K[i, j] = s
+    for i in range(NX):
+        for j in range(NX):
+            IKH[i, j] = (1.0 if i == j else 0.0) - K[i, j]
+    sandwich(IKH, Sigma_p, out, tmp)
+    sandwich(K, R, krk, tmp)
+    for i in range(NX):
+        for j in range(NX):
+            out[i, j] += krk[i, j]
+    symmetrize(out)
+    return True
+
+
+@njit(cache=True)
+def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
+    """``out = (I - K H) dSigma^p (I - K H)^T + K dR K^T`` with ``dR = 2 v Sigma_v`` (tangent of
+    eq:KF_measurement; the Joseph form is stationary in ``K`` at the optimal gain)."""
+    sandwich(IKH, dSp, out, t1)
+    sandwich(K, sigma_v, t2, t1)
+    for i in range(NX):
+        for j in range(NX):
+            out[i, j] += two_v * t2[i, j]
+
+
+@njit(cache=True)
+def _store(dst, k, src):
+    """``dst[k] = src`` for a ``(4, 4)`` block (no row view)."""
+    for i in range(NX):
+        for j in range(NX):
+            dst[k, i, j] = src[i, j]
+
+
+@njit(cache=True)
+def _copy(dst, src):
+    for i in range(NX):
+        for j in range(NX):
+            dst[i, j] = src[i, j]
+
+
+@njit(cache=True)
 def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbase, mode, Sigma, dSigma_dv):
     """Algorithm 2 (Variance Propagation): ``Sigma[k]`` for ``k = 0..N`` along the nominal ``(X, U)``.
 
@@ -80,10 +137,13 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
         Sigma^p_{k+1} = A_k Sigma^m_k A_k^T + W_k Sigma_w W_k^T         # eq:KF_prior
         Sigma^m_{k+1} = Joseph update with S = H Sigma^p H^T + V Sigma_v V^T   # eq:KF_measurement
     ``mode`` is COV_CLOSED (with the update), COV_OPEN (prior only) or COV_NONE (Sigma = 0).
+    The measurement model has ``H = I`` (`model.measurement_jacobians`), so the update is
+    `kalman_update_identity`, and ``V Sigma_v V^T + floor I`` is `model.measurement_covariance`.
 
     ``dSigma_dv[k]`` is the tangent of ``Sigma_k`` along a uniform change of the nominal speed
     (every ``v_j``, ``j <= k``, moved together): ERRATA item 3's dependence of the belief on the
-    nominal, to first order.  Propagated alongside, with ``A' = dA/dv``, ``W' = dW/dv``::
+    nominal, to first order.  Propagated alongside, with the analytic ``A' = dA/dv``, ``W' = dW/dv``
+    of `model.speed_jacobians`::
 
         dSigma^p = A dSigma^m A^T + A' Sigma^m A^T + A Sigma^m A'^T + W' Sigma_w W^T + W Sigma_w W'^T
         dSigma^m = (I - K H) dSigma^p (I - K H)^T + K dR K^T,   dR = 2 v Sigma_v
@@ -92,51 +152,42 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     covariance was singular.
     """
     N = U.shape[0]
-    A, B, W = np.empty((NX, NX)), np.empty((NX, NU)), np.empty((NX, NW))
-    Ae, We = np.empty((NX, NX)), np.empty((NX, NW))
-    H, V, R = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX))
-    Sp, dSp, K = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX))
-    t1, t2, t3 = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NW))
-    xe = np.empty(NX)
-    scratch = (np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)),
-               np.empty((NX, NX)), np.empty((NX, NX)))
-    IKH = scratch[3]
-    eps = 1e-6
     ok = True
     dSigma_dv[:] = 0.0
     Sigma[:] = 0.0
     if mode == COV_NONE:
         return ok
-    Sigma[0] = Sigma0
+    # all scratch blocks in three allocations; the step loop below makes no views
+    A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
+    A, W = A1[0], W1[0]
+    blk = np.empty((14, NX, NX))
+    dA, R, Sm, dSm, Sp, dSp, K, IKH = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
+    S, Sinv, t1, t2, t4, krk = blk[8], blk[9], blk[10], blk[11], blk[12], blk[13]
+    nblk = np.empty((2, NX, NW))
+    dW, t3 = nblk[0], nblk[1]
+    for i in range(NX):
+        for j in range(NX):
+            Sm[i, j] = Sigma0[i, j]
+            dSm[i, j] = 0.0
+    _store(Sigma, 0, Sm)
     for k in range(N):
-        dynamics_jacobians(X[k], U[k], dt, wheelbase, A, B, W)
-        kalman_prior(Sigma[k], A, W, sigma_w, Sp, t1, t3, t2)
-        xe[:] = X[k]
-        xe[2] += eps
-        dynamics_jacobians(xe, U[k], dt, wheelbase, Ae, B, We)
-        for i in range(NX):
-            for j in range(NX):
-                Ae[i, j] = (Ae[i, j] - A[i, j]) / eps
-            for j in range(NW):
-                We[i, j] = (We[i, j] - W[i, j]) / eps
-        tangent_prior(Sigma[k], dSigma_dv[k], A, Ae, W, We, sigma_w, dSp, t1, t3)
-        if mode == COV_OPEN:
-            Sigma[k + 1] = Sp
-            dSigma_dv[k + 1] = dSp
-            continue
-        measurement_jacobians(X[k + 1], H, V)
-        measurement_covariance(X[k + 1], sigma_v, meas_floor, R)
-        if not kalman_update(Sp, H, R, Sigma[k + 1], K, scratch):
-            Sigma[k + 1] = Sp
-            dSigma_dv[k + 1] = dSp
-            ok = False
-            continue
-        sandwich(IKH, dSp, dSigma_dv[k + 1], t1)
-        sandwich(K, sigma_v, t2, t1)
-        two_v = 2.0 * X[k + 1, 2]
-        for i in range(NX):
-            for j in range(NX):
-                dSigma_dv[k + 1, i, j] += two_v * t2[i, j]
+        v, th, a, delta = X[k, 2], X[k, 3], U[k, 0], U[k, 1]
+        jacobians_at(v, th, a, delta, dt, wheelbase, A1, B1, W1, 0)
+        speed_jacobians(v, th, a, delta, dt, wheelbase, dA, dW)
+        kalman_prior(Sm, A, W, sigma_w, Sp, t1, t3, t2)
+        tangent_prior(Sm, dSm, A, dA, W, dW, sigma_w, dSp, t1, t3)
+        updated = False
+        if mode != COV_OPEN:
+            measurement_covariance_at_speed(X[k + 1, 2], sigma_v, meas_floor, R)
+            updated = kalman_update_identity(Sp, R, Sm, K, IKH, S, Sinv, t4, krk)
+            ok = ok and updated
+        if updated:
+            tangent_update(IKH, K, dSp, sigma_v, 2.0 * X[k + 1, 2], dSm, t1, t2)
+        else:
+            _copy(Sm, Sp)
+            _copy(dSm, dSp)
+        _store(Sigma, k + 1, Sm)
+        _store(dSigma_dv, k + 1, dSm)
     return ok
 
 

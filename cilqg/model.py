@@ -18,7 +18,10 @@ Measurement (ERRATA item 2): ``y = x + v m`` with ``m ~ N(0, Sigma_v)``, so ``H 
 ``V = v I`` and ``R = v^2 Sigma_v`` (plus a small noise floor, so that ``S`` stays invertible at
 ``v -> 0``).
 
-All kernels are ``numba.njit`` with explicit loops and write into preallocated arrays.
+All kernels are ``numba.njit`` with explicit loops and write into preallocated arrays.  Kernels
+that run once per step of a trajectory take the trajectory arrays and the step index (``X, U, k``)
+or scalars rather than row views ``X[k]``: inside the hot loops every view costs a reference-count
+round trip, which on these tiny blocks is as expensive as the arithmetic.
 """
 import numpy as np
 from numba import njit
@@ -55,58 +58,130 @@ def curvature(delta, wheelbase):
 
 
 @njit(cache=True)
-def dynamics(x, u, w, dt, wheelbase, out):
-    """``out = f(x, u, w)``, one step of `eq:model` (ERRATA item 5)."""
-    acc = u[0] + w[0]
-    k = curvature(u[1], wheelbase) + w[1]
-    d = x[2] * dt + 0.5 * acc * dt * dt
+def arc_step(px, py, v, theta, acc, k, dt):
+    """`eq:model` on scalars: the state after one step with acceleration ``acc``, curvature ``k``."""
+    d = v * dt + 0.5 * acc * dt * dt
     phi = k * d
     s, c, _, _ = arc_factors(phi)
-    ct, st = np.cos(x[3]), np.sin(x[3])
-    out[0] = x[0] + d * (ct * s - st * c)
-    out[1] = x[1] + d * (st * s + ct * c)
-    out[2] = x[2] + acc * dt
-    out[3] = x[3] + phi
+    ct, st = np.cos(theta), np.sin(theta)
+    return px + d * (ct * s - st * c), py + d * (st * s + ct * c), v + acc * dt, theta + phi
 
 
 @njit(cache=True)
-def dynamics_jacobians(x, u, dt, wheelbase, A, B, W):
-    """``A = df/dx``, ``B = df/du``, ``W = df/dw`` at ``w = 0`` (`eq:coefficient`)."""
-    k = curvature(u[1], wheelbase)
-    dk_ddelta = (1.0 + np.tan(u[1]) ** 2) / wheelbase  # sec^2(delta) / L
-    d = x[2] * dt + 0.5 * u[0] * dt * dt
+def dynamics(x, u, w, dt, wheelbase, out):
+    """``out = f(x, u, w)``, one step of `eq:model` (ERRATA item 5)."""
+    out[0], out[1], out[2], out[3] = arc_step(x[0], x[1], x[2], x[3], u[0] + w[0],
+                                              curvature(u[1], wheelbase) + w[1], dt)
+
+
+@njit(cache=True)
+def advance(X, U, k, dt, wheelbase):
+    """``X[k+1] = f(X[k], U[k], 0)`` in place along a trajectory."""
+    X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = arc_step(
+        X[k, 0], X[k, 1], X[k, 2], X[k, 3], U[k, 0], curvature(U[k, 1], wheelbase), dt)
+
+
+@njit(cache=True)
+def arc_terms(v, theta, a, delta, dt, wheelbase):
+    """Terms shared by the Jacobians at ``w = 0``: ``k, d, phi, cos theta, sin theta`` and
+    ``P = cos(theta) S - sin(theta) C``, ``Qy = sin(theta) S + cos(theta) C`` with their
+    ``phi``-derivatives ``P_phi``, ``Qy_phi`` (``px' = px + d P``, ``py' = py + d Qy``)."""
+    k = curvature(delta, wheelbase)
+    d = v * dt + 0.5 * a * dt * dt
     phi = k * d
     s, c, ds, dc = arc_factors(phi)
-    ct, st = np.cos(x[3]), np.sin(x[3])
-    P = ct * s - st * c          # px' = px + d P(theta, phi)
-    Qy = st * s + ct * c         # py' = py + d Qy(theta, phi)
-    P_phi = ct * ds - st * dc
-    Qy_phi = st * ds + ct * dc
+    ct, st = np.cos(theta), np.sin(theta)
+    return k, d, phi, ct, st, ct * s - st * c, st * s + ct * c, ct * ds - st * dc, st * ds + ct * dc
+
+
+@njit(cache=True)
+def jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j):
+    """``A[j] = df/dx``, ``B[j] = df/du``, ``W[j] = df/dw`` at ``(v, theta, a, delta)``, ``w = 0``
+    (`eq:coefficient`; they do not depend on ``px, py``)."""
+    k, d, phi, _, _, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, a, delta, dt, wheelbase)
+    dk_ddelta = (1.0 + np.tan(delta) ** 2) / wheelbase  # sec^2(delta) / L
     # d(d P)/d(d) along a change of d with fixed k: P + d P_phi k = P + phi P_phi
     Px_d = P + phi * P_phi
     Py_d = Qy + phi * Qy_phi
     half_t2 = 0.5 * dt * dt
     for i in range(NX):
-        for j in range(NX):
-            A[i, j] = 1.0 if i == j else 0.0
-    A[0, 2] = dt * Px_d
-    A[0, 3] = -d * Qy
-    A[1, 2] = dt * Py_d
-    A[1, 3] = d * P
-    A[3, 2] = k * dt
+        for b in range(NX):
+            A[j, i, b] = 1.0 if i == b else 0.0
+    A[j, 0, 2] = dt * Px_d
+    A[j, 0, 3] = -d * Qy
+    A[j, 1, 2] = dt * Py_d
+    A[j, 1, 3] = d * P
+    A[j, 3, 2] = k * dt
     # acceleration enters d and v: the same column for u[0] and w[0]
-    B[0, 0] = half_t2 * Px_d
-    B[1, 0] = half_t2 * Py_d
-    B[2, 0] = dt
-    B[3, 0] = k * half_t2
+    W[j, 0, 0] = half_t2 * Px_d
+    W[j, 1, 0] = half_t2 * Py_d
+    W[j, 2, 0] = dt
+    W[j, 3, 0] = k * half_t2
     # curvature: d/dk of (d P, d Qy, phi) = (d^2 P_phi, d^2 Qy_phi, d)
-    W[0, 1] = d * d * P_phi
-    W[1, 1] = d * d * Qy_phi
-    W[2, 1] = 0.0
-    W[3, 1] = d
+    W[j, 0, 1] = d * d * P_phi
+    W[j, 1, 1] = d * d * Qy_phi
+    W[j, 2, 1] = 0.0
+    W[j, 3, 1] = d
     for i in range(NX):
-        W[i, 0] = B[i, 0]
-        B[i, 1] = W[i, 1] * dk_ddelta
+        B[j, i, 0] = W[j, i, 0]
+        B[j, i, 1] = W[j, i, 1] * dk_ddelta
+
+
+@njit(cache=True)
+def dynamics_jacobians(x, u, dt, wheelbase, A, B, W):
+    """``A = df/dx``, ``B = df/du``, ``W = df/dw`` at ``w = 0`` (`eq:coefficient`): `jacobians_at`
+    for one state."""
+    A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
+    jacobians_at(x[2], x[3], u[0], u[1], dt, wheelbase, A1, B1, W1, 0)
+    A[:] = A1[0]
+    B[:] = B1[0]
+    W[:] = W1[0]
+
+
+@njit(cache=True)
+def arc_factors_second(phi):
+    """``S''`` and ``C''`` of ``S = sin(phi)/phi``, ``C = (1-cos(phi))/phi`` (series near 0)."""
+    if abs(phi) < _SERIES:
+        p2 = phi * phi
+        return -1.0 / 3.0 + p2 / 10.0 - p2 * p2 / 168.0, phi * (-0.25 + p2 / 36.0 - p2 * p2 / 960.0)
+    sp, cp = np.sin(phi), np.cos(phi)
+    p3 = phi * phi * phi
+    return ((2.0 - phi * phi) * sp - 2.0 * phi * cp) / p3, ((phi * phi - 2.0) * cp - 2.0 * phi * sp + 2.0) / p3
+
+
+@njit(cache=True)
+def speed_jacobians(v, theta, a, delta, dt, wheelbase, dA, dW):
+    """``dA = dA/dv``, ``dW = dW/dv`` of `eq:coefficient` (Algorithm 2's tangent along the speed).
+
+    ``d = v T + a T^2/2`` and ``phi = k d`` move with ``v`` (``dd/dv = T``, ``dphi/dv = k T``), so with
+    ``P_pp = cos(theta) S'' - sin(theta) C''`` (``Qy_pp`` alike) and ``Px_d = P + phi P_phi``::
+
+        dPx_d/dv = k T (2 P_phi + phi P_pp)        dPy_d/dv = k T (2 Qy_phi + phi Qy_pp)
+        dA[0, 2] = T dPx_d/dv    dA[0, 3] = -T Py_d    dA[1, 2] = T dPy_d/dv    dA[1, 3] = T Px_d
+        dW[:, 0] = T^2/2 (dPx_d/dv, dPy_d/dv, 0, 0)
+        dW[:, 1] = (d T (2 P_phi + phi P_pp), d T (2 Qy_phi + phi Qy_pp), 0, T)
+    and every other entry (the identity, ``A[3, 2] = k T``, ``W[2, 0] = T``) is constant in ``v``.
+    """
+    k, d, phi, ct, st, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, a, delta, dt, wheelbase)
+    dds, ddc = arc_factors_second(phi)
+    Px_g = 2.0 * P_phi + phi * (ct * dds - st * ddc)   # d(Px_d)/dphi
+    Py_g = 2.0 * Qy_phi + phi * (st * dds + ct * ddc)  # d(Py_d)/dphi
+    for i in range(NX):
+        for b in range(NX):
+            dA[i, b] = 0.0
+    dA[0, 2] = dt * k * dt * Px_g
+    dA[0, 3] = -dt * (Qy + phi * Qy_phi)
+    dA[1, 2] = dt * k * dt * Py_g
+    dA[1, 3] = dt * (P + phi * P_phi)
+    half_t2 = 0.5 * dt * dt
+    dW[0, 0] = half_t2 * k * dt * Px_g
+    dW[1, 0] = half_t2 * k * dt * Py_g
+    dW[2, 0] = 0.0
+    dW[3, 0] = 0.0
+    dW[0, 1] = d * dt * Px_g
+    dW[1, 1] = d * dt * Py_g
+    dW[2, 1] = 0.0
+    dW[3, 1] = dt
 
 
 @njit(cache=True)
@@ -128,7 +203,13 @@ def measurement_jacobians(x, H, V):
 @njit(cache=True)
 def measurement_covariance(x, sigma_v, floor, R):
     """``R = V Sigma_v V^T + floor I = v^2 Sigma_v + floor I`` (ERRATA items 1-2)."""
-    v2 = x[2] * x[2]
+    measurement_covariance_at_speed(x[2], sigma_v, floor, R)
+
+
+@njit(cache=True)
+def measurement_covariance_at_speed(v, sigma_v, floor, R):
+    """`measurement_covariance` for a state of speed ``v`` (``R`` depends on nothing else)."""
+    v2 = v * v
     for i in range(NX):
         for j in range(NX):
             R[i, j] = v2 * sigma_v[i, j] + (floor if i == j else 0.0)
@@ -137,11 +218,10 @@ def measurement_covariance(x, sigma_v, floor, R):
 @njit(cache=True)
 def rollout(x0, U, dt, wheelbase, X):
     """Noise-free forward simulation ``x_{k+1} = f(x_k, u_k, 0)`` from ``x0`` (Algorithm 1, line 1)."""
-    w = np.zeros(NW)
     for i in range(NX):
         X[0, i] = x0[i]
     for k in range(U.shape[0]):
-        dynamics(X[k], U[k], w, dt, wheelbase, X[k + 1])
+        advance(X, U, k, dt, wheelbase)
 
 
 # ---------------------------------------------------------------- numpy-facing conveniences

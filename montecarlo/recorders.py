@@ -17,7 +17,14 @@ an episode only after it ended, e.g. "only violating episodes").
 
 MCAP files are deterministic: the same inputs give the same bytes (all times are simulated time,
 no wall clock, fixed header and metadata, JSON with sorted keys).  Rerun files are not byte-stable
-(the SDK stamps chunk and row ids), but their recording id is derived from method, index and seed.
+(the SDK stamps chunk and row ids), but their recording id is derived from method, index and seed;
+on `close` the per-step chunks of an ``.rrd`` are merged (see `RerunRecorder._compact`).
+
+Scene conventions (both formats): frame ``world``; static obstacles dark red with their safety
+margin (the polygon's Minkowski sum with a disc of radius ``margin``) light red; the ego footprint
+at the true pose (blue, magenta at a collision), the estimated footprint with the p-confidence
+ellipse of the position marginal (Mahalanobis radius^2 ``-2 ln(1 - p)``), the plan with predicted
+ellipses every few knots, moving obstacles' true footprints and predicted means with ellipses.
 """
 import hashlib
 import json
@@ -260,7 +267,10 @@ class _RecorderBase:
             self._file.commit()
         except BaseException:
             self._done = True
-            self._file.discard()
+            try:
+                self._release()
+            finally:
+                self._file.discard()
             raise
         self._done = True
         return self.path
@@ -532,6 +542,46 @@ def rerun_blueprint(x_range, y_range):
     )
 
 
+def _cleanup_orphaned_streams():
+    """Let the SDK free dropped recording streams.
+
+    rerun-sdk 0.41 keeps ~2 threads and a few MB per `RecordingStream` that was disconnected and
+    dropped until this sweep runs (``rr.init`` does the same); a campaign recording many episodes
+    in one process would pile them up otherwise.
+    """
+    try:
+        import rerun_bindings
+
+        rerun_bindings.flush_and_cleanup_orphaned_recordings()
+    except Exception:
+        pass
+
+
+def _save_with_blueprint(rec, path, blueprint):
+    """``rec.save(path, default_blueprint=blueprint)`` without leaking the blueprint's stream.
+
+    The public call builds the blueprint in a temporary stream that rerun-sdk 0.41 never frees (two
+    threads per call).  Here the same steps are done with that stream in hand so it can be closed;
+    if the SDK internals differ, the public call is used.
+    """
+    try:
+        import rerun_bindings as bindings
+        from rerun.recording_stream import RecordingStream
+
+        bp_stream = RecordingStream._from_native(bindings.new_blueprint(
+            application_id=APPLICATION_ID, make_default=False, make_thread_default=False, default_enabled=True))
+    except Exception:
+        rec.save(path, default_blueprint=blueprint)
+        return
+    try:
+        bp_stream.set_time("blueprint", sequence=0)
+        blueprint.to_blueprint()._log_to_stream(bp_stream)
+        storage = bp_stream.memory_recording().storage
+        bindings.save(path=str(path), default_blueprint=storage, recording=rec.to_native(), write_footer=True)
+    finally:
+        bp_stream.disconnect()
+
+
 class RerunRecorder(_RecorderBase):
     """Rerun ``.rrd``: one `rerun.RecordingStream` per episode with a default blueprint.
 
@@ -556,7 +606,7 @@ class RerunRecorder(_RecorderBase):
         try:
             self._rec.set_log_time_enabled(False)   # no wall-clock timeline: only `step` and `sim_time`
             self._rec.set_log_tick_enabled(False)
-            self._rec.save(str(self._file.part), default_blueprint=rerun_blueprint(*self.view_bounds))
+            _save_with_blueprint(self._rec, self._file.part, rerun_blueprint(*self.view_bounds))
             self._rec.send_recording_name(f"{self.method}-{self.index}")
             self._rec.send_property("episode", rr.AnyValues(
                 method=self.method, index=self.index, scenario=scenario.name, seed_info=_seed_json(self.seed_info)))
@@ -642,6 +692,7 @@ class RerunRecorder(_RecorderBase):
         self._rec.flush()
         self._rec.disconnect()  # finishes the file sink (footer)
         self._rec = None
+        _cleanup_orphaned_streams()
         if self.compact:
             self._compact()
 
@@ -664,11 +715,11 @@ class RerunRecorder(_RecorderBase):
             rec2 = self._rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id, send_properties=False)
             rec2.set_log_time_enabled(False)
             rec2.set_log_tick_enabled(False)
-            rec2.save(str(tmp), default_blueprint=rerun_blueprint(*self.view_bounds))
+            _save_with_blueprint(rec2, tmp, rerun_blueprint(*self.view_bounds))
             rec2.send_chunks(store)
             rec2.flush()
             rec2.disconnect()
-            rec2 = None
+            rec2 = store = None
             os.replace(tmp, part)
         except Exception as exc:  # keep the uncompacted (complete) recording
             warnings.warn(f"rerun recording {self.path.name} left uncompacted: {exc}", RuntimeWarning)
@@ -677,7 +728,10 @@ class RerunRecorder(_RecorderBase):
                     rec2.disconnect()
                 except Exception:
                     pass
+            rec2 = None
             tmp.unlink(missing_ok=True)
+        finally:
+            _cleanup_orphaned_streams()
 
     def _release(self):
         if getattr(self, "_rec", None) is not None:
@@ -686,6 +740,7 @@ class RerunRecorder(_RecorderBase):
             except Exception:
                 pass
             self._rec = None
+            _cleanup_orphaned_streams()
 
 
 # --------------------------------------------------------------------------- after the fact

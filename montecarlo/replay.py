@@ -173,10 +173,13 @@ def screenshot(rrd_path, png_path, timeout=60, size="1600x900", check_icd=True):
     attempts = 0
     while True:
         attempts += 1
+        # the recording goes in on stdin ("-"): a file path would be registered with the viewer's
+        # catalog and its chunks fetched on demand, and the screenshot, taken a fixed number of
+        # frames after start, then often shows only the static data
         cmd = [str(binary), "--headless", "--bind", "127.0.0.1", "--port", str(_free_port()),
-               "--window-size", size, "--screenshot-to", str(tmp), str(rrd_path)]
-        with tempfile.TemporaryFile() as log:
-            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
+               "--window-size", size, "--screenshot-to", str(tmp), "-"]
+        with tempfile.TemporaryFile() as log, open(rrd_path, "rb") as data:
+            proc = subprocess.Popen(cmd, stdin=data, stdout=log, stderr=subprocess.STDOUT, env=env,
                                     start_new_session=True)
             try:
                 _wait_unreaped(proc, max(0.1, deadline - time.monotonic()))

@@ -252,6 +252,7 @@ def test_abort_leaves_nothing(tmp_path, scenario, episode, cls):
     assert os.listdir(tmp_path) == []
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_killed_recorder_leaves_no_final_file(tmp_path, scenario, episode):
     data = tmp_path / "episode.pkl"
     data.write_bytes(pickle.dumps((scenario, episode.steps[:4])))
@@ -317,7 +318,9 @@ def test_screenshot(written, tmp_path):
     assert img.std() > 5.0, "blank screenshot"
     assert count_near(img, recorders.OBSTACLE_RGB) > 500, "obstacles not drawn"
     assert count_near(img, recorders.MARGIN_RGB) > 200, "safety margins not drawn"
-    assert count_near(img, recorders.EGO_TRUE_RGB, tol=20) + count_near(img, recorders.COLLISION_RGB, tol=20) > 50
+    assert count_near(img, recorders.PLAN_RGB) > 200, "plan not drawn (temporal data missing)"
+    # the episode collides at its last step only: the collision colour shows the screenshot is at the end
+    assert count_near(img, recorders.COLLISION_RGB) > 200, "not at the last step"
     assert not (tmp_path / "episode.part.png").exists()
 
 
@@ -340,3 +343,45 @@ def test_screenshot_timeout_kills(written, tmp_path):
         screenshot(written[1]["rrd"], tmp_path / "x.png", timeout=0.2, check_icd=False)
     assert time.monotonic() - t0 < 10.0
     assert not list(tmp_path.glob("*.png"))
+
+
+# --------------------------------------------------------------------------- robustness
+def test_optional_arrays_and_non_finite(tmp_path):
+    """Steps without plan/prediction, NaN nees, a scenario without obstacles: still written and read."""
+    sc = make_scenario()
+    import dataclasses
+    bare = dataclasses.replace(sc, obstacles=(), moving_obstacles=())
+    ep = make_episode(sc, steps=4)
+    for s in ep.steps:
+        s.plan_states = s.plan_cov = s.obstacle_true = s.obstacle_mean = s.obstacle_cov = None
+        s.nees = float("nan")
+        s.state_margins = np.array([])
+    ep.state_names = ()
+    paths = record_episode(tmp_path, bare, ep)
+    msgs, _, _ = read_mcap(paths["mcap"])
+    assert len(msgs["/planner"]) == 4 and msgs["/planner"][0][3]["nees"] is None
+    assert msgs["/margins"][0][3]["state"] == {}
+    rows, static = rrd_columns(paths["rrd"])
+    assert len(rows["/metrics/speed"]) == 4 and "/world/obstacles" not in static
+
+
+def test_open_viewer_without_display(written, monkeypatch):
+    from montecarlo.replay import open_viewer
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    res = open_viewer(written[1]["rrd"])
+    if sys.platform.startswith("linux"):
+        assert not res and res.reason and "\n" not in res.reason
+
+
+def test_no_thread_leak(tmp_path, scenario):
+    """Many episodes in one process (a campaign) must not pile up SDK threads."""
+    if not os.path.isdir("/proc/self/task"):
+        pytest.skip("thread count needs /proc")
+    ep = make_episode(scenario, steps=3)
+    record_episode(tmp_path, scenario, ep)
+    before = len(os.listdir("/proc/self/task"))
+    for i in range(5):
+        ep.index = 100 + i
+        record_episode(tmp_path, scenario, ep)
+    assert len(os.listdir("/proc/self/task")) <= before + 2

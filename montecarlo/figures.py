@@ -1,0 +1,859 @@
+"""``cilqg figures``: the paper's Fig. 2-5 for the built-in scenarios, and `plot_plan` (``cilqg plan --plot``).
+
+Every scenario is solved once from its initial belief with every method of `cilqg.problem.METHODS`.
+The drawings follow Sec. V of the paper:
+
+* dark red: static obstacles; light red: their safety margin ``eta`` (the polygon grown by a disc of
+  radius ``eta``, a Minkowski sum);
+* dashed grey: the reference path;
+* per method a line (the planned mean positions) and p-confidence ellipses of the 2-D position
+  marginal of the belief along the plan, ``{x: (x - mean)^T Sigma^-1 (x - mean) <= chi2_2^-1(p)}``
+  (ERRATA item 12).  The belief is the closed-loop one (Algorithm 2, `closed_loop_covariance`) for
+  every method, except Open CILQG in Fig. 3, which shows its own open-loop covariance ``plan.cov``;
+* "constraint function": for each step ``k = 1..N`` the largest obstacle chance-constraint value
+  ``g + Phi^-1(p) sqrt(dg Sigma dg^T)`` (`state_margins` without the speed bound), ``<= 0`` where all
+  of them hold as planned.
+
+Figures (only those whose scenario is selected with ``--scenarios``):
+
+=========================  ==============  ====================================================
+``fig2_two_static.png``    two-static      CILQG, GBSP, CILQR: ellipses (full view, zoom on the
+                                           gap), speed ``v_k``, constraint function
+``fig3_open_closed.png``   two-static      CILQG vs Open CILQG: ellipses, speed, constraint function
+``fig4_curved_static.png`` curved-static   CILQG, GBSP, CILQR: ellipses (full view, zoom on the
+                                           obstacle), curvature ``kappa_k = tan(delta_k)/L``
+                                           against its bound and the tightened bound, constraint
+                                           function
+``fig5_dynamic.png``       dynamic         all methods and the moving obstacle's prediction
+                                           (time-matched snapshots), speed, constraint function
+=========================  ==============  ====================================================
+
+``figures.json`` beside them: ``{"p": {scenario: p}, "figures": [file, ...], "results": {scenario:
+{method: {...}}}}`` where each result holds ``status``, ``solve_ms``, ``chance_margin`` and
+``control_margin`` (`plan_margins`: ``<= 0`` means every chance constraint holds as planned, with the
+closed-loop belief), ``min_speed`` and ``final_speed`` [m/s], ``cost``, ``outer_iterations``,
+``inner_iterations`` and ``final_position`` [m].
+
+All files are written to a temporary name in the target folder and renamed, so an interrupted run
+leaves no half-written PNG.
+"""
+import json
+import os
+
+import numpy as np
+
+from cilqg.geometry import ellipse_points
+
+DEFAULT_OUT = os.path.join("logs", "figures")
+DPI = 150
+
+# Method colours, the same in every figure; CILQG is drawn on top.
+METHOD_STYLE = {
+    "cilqg": {"color": "#1f77b4", "zorder": 6},
+    "gbsp": {"color": "#2ca02c", "zorder": 5},
+    "cilqr": {"color": "#ff7f0e", "zorder": 4},
+    "open-cilqg": {"color": "#9467bd", "zorder": 3},
+}
+OBSTACLE_COLOR = "#8b1a1a"
+MARGIN_COLOR = "#f5b7b1"
+REFERENCE_COLOR = "0.55"
+MOVING_COLOR = "#7b241c"
+VIOLATION_COLOR = "#fdecea"
+
+# (file, scenario, builder name): the paper's figures for our scenarios
+FIGURES = (
+    ("fig2_two_static.png", "two-static", "_fig2"),
+    ("fig3_open_closed.png", "two-static", "_fig3"),
+    ("fig4_curved_static.png", "curved-static", "_fig4"),
+    ("fig5_dynamic.png", "dynamic", "_fig5"),
+)
+
+_RC = {
+    "font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
+    "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 13, "axes.grid": True,
+    "grid.alpha": 0.3, "grid.linewidth": 0.6, "legend.framealpha": 0.92,
+}
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _style(method):
+    return METHOD_STYLE.get(method, {"color": "0.3", "zorder": 3})
+
+
+def _label(method):
+    from cilqg.problem import METHODS
+    m = METHODS.get(method)
+    return m.label if m is not None and m.label else method
+
+
+# ============================================================================ geometry helpers
+def ellipse_radius2(p):
+    """Squared Mahalanobis radius of the p-region of a 2-D Gaussian: ``chi2_2^-1(p) = -2 ln(1 - p)``."""
+    from scipy.stats import chi2
+    return float(chi2.ppf(p, 2))
+
+
+def grown_polygon(vertices, margin, max_step=np.pi / 24):
+    """Boundary of a convex CCW polygon grown by a disc of radius ``margin`` (Minkowski sum), ``(n, 2)``."""
+    verts = np.asarray(vertices, dtype=float)
+    if margin <= 0:
+        return verts.copy()
+    nv = len(verts)
+    out = []
+    for i in range(nv):
+        e_in, e_out = verts[i] - verts[i - 1], verts[(i + 1) % nv] - verts[i]
+        a0 = np.arctan2(-e_in[0], e_in[1])    # outward normal (ey, -ex) of a CCW edge
+        a1 = np.arctan2(-e_out[0], e_out[1])
+        da = (a1 - a0) % (2 * np.pi)
+        ang = a0 + np.linspace(0.0, da, max(2, int(np.ceil(da / max_step)) + 1))
+        out.append(verts[i] + margin * np.column_stack([np.cos(ang), np.sin(ang)]))
+    return np.vstack(out)
+
+
+def _steps(n, stride):
+    """``0, stride, 2 stride, ..., n`` (always including ``n``)."""
+    ks = list(range(0, n + 1, stride))
+    if ks[-1] != n:
+        ks.append(n)
+    return ks
+
+
+def constraint_function(problem, states, cov):
+    """``(N,)``: for ``k = 1..N`` the largest obstacle chance-constraint value (-inf without obstacles)."""
+    from cilqg.problem import state_margins
+    sm = state_margins(problem, states, cov)[1:, :-1]  # drop step 0 and the (hard) speed bound
+    if sm.shape[1] == 0:
+        return np.full(sm.shape[0], -np.inf)
+    return sm.max(axis=1)
+
+
+def _headings(points):
+    """Headings of a polyline of positions ``(n, 2)`` from finite differences."""
+    d = np.gradient(points, axis=0)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+# ============================================================================ drawing helpers
+def _draw_static(ax, problem, legend=None):
+    from matplotlib.patches import Patch, Polygon
+    for poly, eta in zip(problem.polygons, problem.poly_margin):
+        ax.add_patch(Polygon(grown_polygon(poly, float(eta)), closed=True, fc=MARGIN_COLOR, ec="none", zorder=1))
+        ax.add_patch(Polygon(np.asarray(poly), closed=True, fc=OBSTACLE_COLOR, ec="none", zorder=2))
+    if legend is not None and len(problem.polygons):
+        legend.append(Patch(fc=OBSTACLE_COLOR, label="static obstacle"))
+        legend.append(Patch(fc=MARGIN_COLOR, label=r"safety margin $\eta$"))
+
+
+def _reference_points(scenario, problem, extra=15.0):
+    if scenario is None:
+        return problem.ref[:, :2]
+    s0 = scenario.reference.project(problem.x0[:2])
+    s1 = s0 + scenario.ref_speed * scenario.dt * scenario.horizon + extra
+    pos, _ = scenario.reference.sample(np.linspace(s0 - extra, s1, 400))
+    return pos
+
+
+def _draw_reference(ax, scenario, problem, legend=None):
+    from matplotlib.lines import Line2D
+    ref = _reference_points(scenario, problem)
+    ax.plot(ref[:, 0], ref[:, 1], ls="--", color=REFERENCE_COLOR, lw=1.1, zorder=2.5)
+    if legend is not None:
+        legend.append(Line2D([], [], ls="--", color=REFERENCE_COLOR, lw=1.1, label="reference"))
+
+
+def _ellipse_polys(states, cov, steps, r2):
+    return [ellipse_points(states[k, :2], cov[k, :2, :2], r2) for k in steps]
+
+
+def _draw_plan(ax, method, states, cov, steps, r2, legend=None, label=None, fill=0.10, lw=0.9,
+               line=True, color=None, zorder=None):
+    """One method: its planned mean positions and p-ellipses at ``steps``."""
+    from matplotlib.collections import PolyCollection
+    from matplotlib.colors import to_rgba
+    from matplotlib.lines import Line2D
+    st = _style(method)
+    color = color or st["color"]
+    z = st["zorder"] if zorder is None else zorder
+    polys = _ellipse_polys(states, cov, steps, r2)
+    ax.add_collection(PolyCollection(polys, facecolors=[to_rgba(color, fill)], edgecolors=[to_rgba(color, 0.9)],
+                                     linewidths=lw, zorder=z))
+    if line:
+        ax.plot(states[:, 0], states[:, 1], color=color, lw=1.6, zorder=z + 0.5)
+        ax.plot(states[0, 0], states[0, 1], "o", color=color, ms=4, zorder=z + 0.5)
+    if legend is not None:
+        legend.append(Line2D([], [], color=color, lw=1.6, label=label or _label(method)))
+    return np.vstack(polys + [states[:, :2]])
+
+
+def _draw_moving(ax, problem, steps, r2, legend=None, margin_steps=(), cmap_name="Reds", marks=()):
+    """Moving obstacles: predicted means, p-ellipses of their own covariance (light -> dark with ``k``),
+    margin circles at ``margin_steps`` and step labels at ``marks``."""
+    from matplotlib import colormaps
+    from matplotlib.collections import PolyCollection
+    from matplotlib.colors import to_rgba
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle
+    cmap = colormaps[cmap_name]
+    N = problem.horizon
+    pts = []
+    for j in range(problem.mov_mean.shape[0]):
+        mean, cov, eta = problem.mov_mean[j], problem.mov_cov[j], float(problem.mov_margin[j])
+        ax.plot(mean[:, 0], mean[:, 1], ls="-", color=MOVING_COLOR, lw=1.0, alpha=0.8, zorder=2.6)
+        polys = _ellipse_polys(mean, cov, steps, r2)
+        cols = [cmap(0.35 + 0.6 * k / max(N, 1)) for k in steps]
+        ax.add_collection(PolyCollection(polys, facecolors=[to_rgba(c, 0.10) for c in cols], edgecolors=cols,
+                                         linewidths=0.8, zorder=2.7))
+        for k in margin_steps:
+            ax.add_patch(Circle(mean[k], eta, fill=False, ec=MOVING_COLOR, ls=(0, (2, 2)), lw=0.8, zorder=2.7))
+        for k in marks:
+            ax.plot(*mean[k], "s", color=cmap(0.35 + 0.6 * k / max(N, 1)), mec="k", mew=0.5, ms=4.5, zorder=7)
+            ax.annotate(f"{k}", mean[k], xytext=(0, 6), textcoords="offset points", ha="center", va="bottom",
+                        fontsize=7.5, color=MOVING_COLOR, zorder=7)
+        pts.extend(polys)
+        pts.append(mean)
+    if legend is not None and problem.mov_mean.shape[0]:
+        legend.append(Line2D([], [], color=MOVING_COLOR, lw=1.0, marker="o", mfc="none", ms=6,
+                             label="moving obstacle: prediction, p-ellipses"))
+        if len(margin_steps):
+            legend.append(Line2D([], [], color=MOVING_COLOR, lw=0.8, ls=(0, (2, 2)), label=r"its margin $\eta$"))
+    return np.vstack(pts) if pts else np.zeros((0, 2))
+
+
+def _set_limits(ax, points, pad=1.5, xlim=None, ylim=None):
+    pts = np.asarray(points, float)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if xlim is None:
+        xlim = (pts[:, 0].min() - pad, pts[:, 0].max() + pad)
+    if ylim is None:
+        ylim = (pts[:, 1].min() - pad, pts[:, 1].max() + pad)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal", adjustable="box")
+
+
+def _topdown_labels(ax, title):
+    ax.set_title(title)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def _plot_speed(ax, problem, plans, methods, title, ref_speed=None):
+    from matplotlib.lines import Line2D
+    k = np.arange(problem.horizon + 1)
+    handles = []
+    for m in methods:
+        st = _style(m)
+        ax.plot(k, plans[m].states[:, 2], color=st["color"], lw=1.6, zorder=st["zorder"])
+        handles.append(Line2D([], [], color=st["color"], lw=1.6, label=_label(m)))
+    v_ref = float(problem.ref[0, 2]) if ref_speed is None else ref_speed
+    ax.axhline(v_ref, ls="--", color=REFERENCE_COLOR, lw=1.0, zorder=1)
+    handles.append(Line2D([], [], ls="--", color=REFERENCE_COLOR, lw=1.0, label="reference speed"))
+    lo = min(float(plans[m].states[:, 2].min()) for m in methods)
+    hi = max(max(float(plans[m].states[:, 2].max()) for m in methods), v_ref)
+    span = max(hi - lo, 0.5)
+    ax.set_ylim(max(0.0, lo - 0.15 * span) if lo >= 0 else lo - 0.15 * span, hi + 0.25 * span)
+    ax.set_xlim(0, problem.horizon)
+    ax.set_title(title)
+    ax.set_xlabel(f"step k  (T = {problem.dt:g} s)")
+    ax.set_ylabel(r"speed $v_k$ [m/s]")
+    ax.legend(handles=handles, loc="best")
+
+
+def _plot_constraint(ax, problem, series, title, floor=-5.0):
+    """``series``: list of (label, values (N,), colour, linestyle, zorder)."""
+    from matplotlib.lines import Line2D
+    k = np.arange(1, problem.horizon + 1)
+    handles = []
+    hi = 0.0
+    lo = 0.0
+    for label, vals, color, ls, z in series:
+        ax.plot(k, vals, color=color, ls=ls, lw=1.6 if ls == "-" else 1.2, zorder=z)
+        finite = vals[np.isfinite(vals)]
+        if finite.size:
+            label = f"{label}: max {finite.max():+.3f}"
+        handles.append(Line2D([], [], color=color, ls=ls, lw=1.6 if ls == "-" else 1.2, label=label))
+        if finite.size:
+            hi, lo = max(hi, float(finite.max())), min(lo, float(finite.min()))
+    top = hi + 0.15 * max(hi - max(lo, floor), 1.0)
+    bottom = max(lo, floor) - 0.05 * (top - max(lo, floor))
+    ax.axhspan(0.0, top + 10.0, color=VIOLATION_COLOR, zorder=0)
+    ax.axhline(0.0, color="k", lw=1.0, zorder=1)
+    handles.append(Line2D([], [], color="k", lw=1.0, label="0 (violated above)"))
+    ax.set_ylim(bottom, top)
+    ax.set_xlim(0, problem.horizon)
+    ax.set_title(title)
+    ax.set_xlabel(f"step k  (T = {problem.dt:g} s)")
+    ylabel = r"max$_i$ $g_i + \Phi^{-1}(p)\sqrt{\nabla g_i \Sigma_k \nabla g_i^{\top}}$ [m]"
+    ax.set_ylabel(ylabel)
+    if lo < floor:
+        ax.text(0.01, 0.015, f"clipped below {floor:g} m", transform=ax.transAxes, fontsize=7.5, color="0.35",
+                ha="left", va="bottom")
+    # the legend goes into the lower corner with the longest run of steps whose values all lie low
+    vals = np.vstack([np.where(np.isfinite(v), v, bottom) for _, v, _, _, _ in series])
+    free = np.all(vals < bottom + 0.45 * (top - bottom), axis=0)
+    lead = int(np.argmin(free)) if not free.all() else len(free)
+    trail = int(np.argmin(free[::-1])) if not free.all() else len(free)
+    if max(lead, trail) >= 0.3 * len(free):
+        ax.legend(handles=handles, loc="lower left" if lead >= trail else "lower right",
+                  bbox_to_anchor=(0.0, 0.06, 1.0, 0.94))
+    else:
+        ax.legend(handles=handles, loc="best")
+
+
+def _constraint_series(solved, methods, covs=None):
+    covs = covs or {}
+    out = []
+    for m in methods:
+        st = _style(m)
+        cov = covs.get(m, solved.closed[m])
+        out.append((_label(m), constraint_function(solved.problem, solved.plans[m].states, cov), st["color"], "-",
+                    st["zorder"]))
+    return out
+
+
+# ============================================================================ saving
+def _save_figure(fig, path):
+    """Save ``fig`` as PNG to ``path`` via a temporary file in the same folder and a rename."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=DPI)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _save_text(text, path):
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+# ============================================================================ plot_plan
+def plot_plan(scenario, problem, plans, path, stride=None, covariance="closed"):
+    """Top-down view of one or more plans of ``problem``; saved as a PNG at ``path``.
+
+    ``plans``: ``{method: Plan}``.  ``covariance``: ``"closed"`` draws the closed-loop belief along
+    each plan (Algorithm 2, the same for every method); ``"own"`` the covariance the method planned
+    with (``plan.cov``; zero for CILQR).
+    """
+    from cilqg.problem import closed_loop_covariance
+    if covariance not in ("closed", "own"):
+        raise ValueError(f"covariance must be 'closed' or 'own', got {covariance!r}")
+    plt = _pyplot()
+    r2 = ellipse_radius2(problem.p)
+    N = problem.horizon
+    stride = stride or (2 if N <= 30 else 3)
+    steps = _steps(N, stride)
+    with plt.rc_context(_RC):
+        fig, ax = plt.subplots(figsize=(10, 5.5))
+        legend = []
+        _draw_static(ax, problem, legend)
+        _draw_reference(ax, scenario, problem, legend)
+        pts = [problem.ref[:, :2]]
+        for m, plan in plans.items():
+            cov = plan.cov if covariance == "own" else closed_loop_covariance(problem, plan.states, plan.controls)
+            pts.append(_draw_plan(ax, m, plan.states, cov, steps, r2, legend,
+                                  label=f"{_label(m)} ({plan.status})"))
+        if problem.mov_mean.shape[0]:
+            marks = [k for k in range(0, N + 1, 10)]
+            pts.append(_draw_moving(ax, problem, steps, r2, legend, margin_steps=marks, marks=marks))
+        pts = np.vstack(pts)
+        # include the obstacles near the plans
+        lo, hi = pts.min(axis=0) - 3.0, pts.max(axis=0) + 3.0
+        for poly, eta in zip(problem.polygons, problem.poly_margin):
+            g = grown_polygon(poly, float(eta))
+            if np.all(g.max(axis=0) >= lo) and np.all(g.min(axis=0) <= hi):
+                pts = np.vstack([pts, np.clip(g, lo - 4.0, hi + 4.0)])
+        _set_limits(ax, pts, pad=1.0)
+        name = scenario.name if scenario is not None else "plan"
+        which = "closed-loop" if covariance == "closed" else "planned"
+        _topdown_labels(ax, f"{name}: planned mean positions and p = {problem.p:g} ellipses of the {which} belief "
+                            f"(every {stride} steps)")
+        ax.legend(handles=legend, loc="best")
+        fig.tight_layout()
+        try:
+            _save_figure(fig, path)
+        finally:
+            plt.close(fig)
+    return path
+
+
+# ============================================================================ solving
+class Solved:
+    """One scenario solved from its initial belief with every method."""
+
+    def __init__(self, scenario, problem, plans, closed, summary):
+        self.scenario, self.problem, self.plans, self.closed, self.summary = scenario, problem, plans, closed, summary
+
+
+def solve_scenario(scenario, methods=None):
+    from cilqg.problem import METHODS, closed_loop_covariance, plan_margins, solve
+    methods = list(methods or METHODS)
+    problem = scenario.problem()
+    plans, closed, summary = {}, {}, {}
+    for m in methods:
+        plan = solve(problem, m)
+        plans[m] = plan
+        closed[m] = closed_loop_covariance(problem, plan.states, plan.controls)
+        chance, control = plan_margins(problem, plan)
+        v = plan.states[:, 2]
+        summary[m] = {
+            "status": plan.status, "solve_ms": round(float(plan.solve_ms), 3),
+            "chance_margin": float(chance), "control_margin": float(control),
+            "min_speed": float(v.min()), "final_speed": float(v[-1]), "cost": float(plan.cost),
+            "outer_iterations": plan.outer_iterations, "inner_iterations": plan.inner_iterations,
+            "final_position": [float(plan.states[-1, 0]), float(plan.states[-1, 1])],
+        }
+    return Solved(scenario, problem, plans, closed, summary)
+
+
+def _warm_up(scenario):
+    """One discarded solve so that loading the compiled kernels is not billed to the first method."""
+    from cilqg.problem import solve
+    solve(scenario.problem(), "cilqr")
+
+
+# ============================================================================ the figures
+def _gs_figure(plt, figsize, height_ratios, ncols=1, **kw):
+    fig = plt.figure(figsize=figsize)
+    gs = fig.add_gridspec(len(height_ratios), ncols, height_ratios=height_ratios, **kw)
+    return fig, gs
+
+
+def _fit_rows(fig, gs, rows, legend=None, legend_ncol=6, note=None, iterations=3):
+    """Size the rows of ``gs`` so that equal-aspect top-down panels fill their slots, then `tight_layout`.
+
+    ``rows``: per row either a height in inches or a list of top-down axes (the row gets the height the
+    tallest of them needs at its slot width, plus its title and labels).  ``legend``: handles of one
+    figure legend under the title; ``note``: a footnote (wrapped) under the panels.
+    """
+    import textwrap
+    width = fig.get_figwidth()
+    title_in = 0.5
+    handles = []
+    for h in legend or ():
+        if h.get_label() not in [x.get_label() for x in handles]:
+            handles.append(h)
+    n_leg = -(-len(handles) // legend_ncol) if handles else 0
+    legend_in = 0.22 * n_leg
+    note_lines = textwrap.wrap(note, 170) if note else []
+    note_in = 0.1 + 0.17 * len(note_lines) if note_lines else 0.0
+    deco = {}
+    for _ in range(iterations):
+        heights = []
+        for i, row in enumerate(rows):
+            if isinstance(row, (int, float)):
+                heights.append(float(row))
+                continue
+            need = 0.0
+            for ax in row:
+                slot = ax.get_position(original=True)
+                (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+                need = max(need, slot.width * width * abs(y1 - y0) / abs(x1 - x0))
+            heights.append(need + deco.get(i, 0.85))
+        gs.set_height_ratios(heights)
+        height = sum(heights) + title_in + legend_in + note_in
+        fig.set_size_inches(width, height)
+        fig.tight_layout(rect=(0.0, note_in / height, 1.0, 1.0 - (title_in + legend_in) / height))
+        renderer = fig.canvas.get_renderer()
+        for i, row in enumerate(rows):  # measured decorations (title, labels) of the top-down rows
+            if not isinstance(row, (int, float)):
+                deco[i] = max((ax.get_tightbbox(renderer).height / fig.dpi
+                               - ax.get_position().height * height) for ax in row) + 0.15
+    height = fig.get_figheight()
+    if handles:
+        ncol = min(legend_ncol, len(handles))
+        fig.legend(handles=_row_major(handles, ncol), loc="upper center", ncol=ncol, fontsize=8.5,
+                   bbox_to_anchor=(0.5, 1.0 - (title_in - 0.08) / height), frameon=False, borderaxespad=0.0)
+    if note_lines:
+        fig.text(0.5, 0.04 / height, "\n".join(note_lines), ha="center", va="bottom", fontsize=8, color="0.3")
+
+
+def _row_major(items, ncol):
+    """Reorder ``items`` so that a legend (which fills column by column) reads row by row."""
+    n = len(items)
+    nrows, n_large = divmod(n, ncol)
+    out = []
+    for c in range(ncol):
+        for r in range(nrows + (1 if c < n_large else 0)):
+            out.append(items[r * ncol + c])
+    return out
+
+
+def _ellipse_note(p):
+    from scipy.stats import norm
+    return (f"Ellipses: the p-region of the 2-D position belief, Mahalanobis radius √χ²₂⁻¹(p) = "
+            f"{np.sqrt(ellipse_radius2(p)):.2f}. Each obstacle constraint is tightened by Φ⁻¹(p) = "
+            f"{norm.ppf(p):.2f} standard deviations along its own gradient only, so the ellipse of a plan that "
+            f"satisfies every chance constraint can still reach into the light red margin.")
+
+
+def _zoom_box(points, xlim):
+    """y-range of ``points`` whose x lies in ``xlim``."""
+    sel = points[(points[:, 0] >= xlim[0]) & (points[:, 0] <= xlim[1])]
+    return (sel[:, 1].min(), sel[:, 1].max()) if sel.size else (points[:, 1].min(), points[:, 1].max())
+
+
+def _obstacle_bbox(problem):
+    g = np.vstack([grown_polygon(p, float(e)) for p, e in zip(problem.polygons, problem.poly_margin)])
+    return g.min(axis=0), g.max(axis=0)
+
+
+def _topdown_panel(ax, solved, methods, stride, covs=None, labels=None, fill=0.10, legend=None):
+    """Static obstacles, reference and the methods' plans with ellipses; returns the drawn points."""
+    pb, sc = solved.problem, solved.scenario
+    r2 = ellipse_radius2(pb.p)
+    covs, labels = covs or {}, labels or {}
+    _draw_static(ax, pb, legend)
+    _draw_reference(ax, sc, pb, legend)
+    return np.vstack([_draw_plan(ax, m, solved.plans[m].states, covs.get(m, solved.closed[m]),
+                                 _steps(pb.horizon, stride), r2, legend, label=labels.get(m), fill=fill)
+                      for m in methods])
+
+
+def _fig2(plt, solved):
+    """Two static obstacles: CILQG, GBSP, CILQR."""
+    methods = [m for m in ("cilqg", "gbsp", "cilqr") if m in solved.plans]
+    pb, sc = solved.problem, solved.scenario
+    fig, gs = _gs_figure(plt, (11, 10), [1.0, 1.0, 1.0], ncols=2)
+    ax_a = fig.add_subplot(gs[0, :])
+    ax_b = fig.add_subplot(gs[1, :])
+    ax_c, ax_d = fig.add_subplot(gs[2, 0]), fig.add_subplot(gs[2, 1])
+    lo, hi = _obstacle_bbox(pb)
+    legend = []
+    pts = _topdown_panel(ax_a, solved, methods, 3, legend=legend)
+    _set_limits(ax_a, pts, pad=1.0, ylim=(pts[:, 1].min() - 2.0, pts[:, 1].max() + 2.5))
+    _topdown_labels(ax_a, f"(a) planned paths with p = {pb.p:g} ellipses of the closed-loop belief (every 3 steps)")
+    pts = _topdown_panel(ax_b, solved, methods, 2, legend=None)
+    xlim = (lo[0] - 7.0, hi[0] + 7.0)
+    ylo, yhi = _zoom_box(pts, xlim)
+    _set_limits(ax_b, pts, xlim=xlim, ylim=(ylo - 0.9, yhi + 0.9))
+    _topdown_labels(ax_b, "(b) zoom on the gap (every 2 steps)")
+    _plot_speed(ax_c, pb, solved.plans, methods, "(c) speed profile")
+    _plot_constraint(ax_d, pb, _constraint_series(solved, methods), "(d) constraint function (closed-loop belief)")
+    fig.suptitle(f"Fig. 2  Two static obstacles ({sc.name}, p = {pb.p:g})")
+    _fit_rows(fig, gs, [[ax_a], [ax_b], 3.6], legend=legend, note=_ellipse_note(pb.p))
+    return fig
+
+
+def _fig3(plt, solved):
+    """Closed-loop CILQG vs Open CILQG (with its own open-loop covariance)."""
+    methods = [m for m in ("cilqg", "open-cilqg") if m in solved.plans]
+    pb, sc = solved.problem, solved.scenario
+    own = {"open-cilqg": solved.plans["open-cilqg"].cov} if "open-cilqg" in solved.plans else {}
+    labels = {"cilqg": "CILQG (closed-loop belief)", "open-cilqg": "Open CILQG (its open-loop belief)"}
+    fig, gs = _gs_figure(plt, (11, 8), [1.0, 1.0], ncols=2)
+    ax_a = fig.add_subplot(gs[0, :])
+    ax_b, ax_c = fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[1, 1])
+    legend = []
+    pts = _topdown_panel(ax_a, solved, methods, 3, covs=own, labels=labels, fill=0.06, legend=legend)
+    lo, hi = _obstacle_bbox(pb)
+    _set_limits(ax_a, pts, pad=1.0, ylim=(max(pts[:, 1].min(), lo[1]) - 1.0, min(pts[:, 1].max(), hi[1]) + 1.0))
+    _topdown_labels(ax_a, f"(a) planned paths with p = {pb.p:g} ellipses (every 3 steps)")
+    _plot_speed(ax_b, pb, solved.plans, methods, "(b) speed profile")
+    series = []
+    for m in methods:
+        st = _style(m)
+        cov = own.get(m, solved.closed[m])
+        series.append((labels[m].replace(" belief", ""), constraint_function(pb, solved.plans[m].states, cov),
+                       st["color"], "-", st["zorder"]))
+    if "open-cilqg" in methods:
+        st = _style("open-cilqg")
+        series.append(("Open CILQG (closed-loop)",
+                       constraint_function(pb, solved.plans["open-cilqg"].states, solved.closed["open-cilqg"]),
+                       st["color"], ":", st["zorder"]))
+    _plot_constraint(ax_c, pb, series, "(c) constraint function")
+    fig.suptitle(f"Fig. 3  Closed-loop and open-loop CILQG ({sc.name}, p = {pb.p:g})")
+    _fit_rows(fig, gs, [[ax_a], 3.6], legend=legend, legend_ncol=5)
+    return fig
+
+
+def _reference_curvature(scenario, problem, h=2.0):
+    """Signed curvature of the reference path at the reference points ``k = 0..N-1``: the circle through
+    the path points ``h`` metres behind, at and ahead (positions are exact on a polyline, headings are not)."""
+    if scenario is None:
+        P = problem.ref[:, :2]
+        a, b, c = P[:-2], P[1:-1], P[2:]
+        pad = True
+    else:
+        s0 = scenario.reference.project(problem.x0[:2])
+        s = s0 + scenario.ref_speed * scenario.dt * np.arange(problem.horizon)
+        a, b, c = (scenario.reference.sample(s + d)[0] for d in (-h, 0.0, h))
+        pad = False
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    lens = np.hypot(*(b - a).T) * np.hypot(*(c - b).T) * np.hypot(*(c - a).T)
+    kappa = 2.0 * cross / np.maximum(lens, 1e-12)
+    return np.concatenate([kappa[:1], kappa]) if pad else kappa
+
+
+def _fig4(plt, solved):
+    """Curved reference with one static obstacle: CILQG, GBSP, CILQR; curvature and its bound."""
+    from matplotlib.lines import Line2D
+    from cilqg.model import curvature
+    methods = [m for m in ("cilqg", "gbsp", "cilqr") if m in solved.plans]
+    pb, sc = solved.problem, solved.scenario
+    fig, gs = _gs_figure(plt, (11, 10), [1.0, 1.0], ncols=2)
+    ax_a, ax_b = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1])
+    ax_c, ax_d = fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[1, 1])
+    lo, hi = _obstacle_bbox(pb)
+    legend = []
+    pts = _topdown_panel(ax_a, solved, methods, 3, legend=legend)
+    allp = np.vstack([pts, lo[None], hi[None]])
+    c, half = 0.5 * (allp.min(axis=0) + allp.max(axis=0)), 0.5 * np.ptp(allp, axis=0).max() + 1.5
+    _set_limits(ax_a, allp, xlim=(c[0] - half, c[0] + half), ylim=(c[1] - half, c[1] + half))
+    _topdown_labels(ax_a, f"(a) p = {pb.p:g} ellipses, closed-loop belief (every 3 steps)")
+    pts = _topdown_panel(ax_b, solved, methods, 2)
+    c = 0.5 * (lo + hi)
+    half = 0.5 * max(hi - lo) + 4.5
+    _set_limits(ax_b, pts, xlim=(c[0] - half, c[0] + half), ylim=(c[1] - half, c[1] + half))
+    _topdown_labels(ax_b, "(b) zoom on the obstacle (every 2 steps)")
+    # (c) curvature
+    k = np.arange(pb.horizon)
+    handles, kap_all = [], []
+    for m in methods:
+        st = _style(m)
+        kap = np.array([curvature(d, pb.wheelbase) for d in solved.plans[m].controls[:, 1]])
+        kap_all.append(kap)
+        ax_c.step(k, kap, where="post", color=st["color"], lw=1.6, zorder=st["zorder"])
+        handles.append(Line2D([], [], color=st["color"], lw=1.6, label=_label(m)))
+    ref_kappa = _reference_curvature(sc, pb)
+    ax_c.plot(k, ref_kappa, color=REFERENCE_COLOR, ls="--", lw=1.0, zorder=1)
+    handles.append(Line2D([], [], color=REFERENCE_COLOR, ls="--", lw=1.0, label="reference path"))
+    kmin, kmax = (float(b) for b in pb.curvature_bounds)
+    gk = pb.z * float(np.sqrt(pb.sigma_w[1, 1]))
+    kap_all = np.concatenate(kap_all + [ref_kappa])
+    bounds = [(kmax, "--"), (kmax - gk, ":")]
+    if kap_all.min() < 0.5 * kmin:
+        bounds += [(kmin, "--"), (kmin + gk, ":")]
+    for b, ls in bounds:
+        ax_c.axhline(b, color="#d62728", ls=ls, lw=1.3, zorder=2)
+    handles.append(Line2D([], [], color="#d62728", ls="--", lw=1.3, label=rf"bound $\kappa_{{max}}$ = {kmax:g}"))
+    handles.append(Line2D([], [], color="#d62728", ls=":", lw=1.3,
+                          label=rf"tightened $\kappa_{{max}} - \Phi^{{-1}}(p)\,\sigma_\kappa$ = {kmax - gk:.4f}"))
+    ylo = min(kap_all.min(), min(b for b, _ in bounds))
+    yhi = max(kap_all.max(), max(b for b, _ in bounds))
+    span = yhi - ylo
+    ax_c.set_ylim(ylo - 0.08 * span, yhi + 0.4 * span)
+    ax_c.set_xlim(0, pb.horizon)
+    ax_c.set_title(r"(c) curvature $\kappa_k = \tan(\delta_k)/L$")
+    ax_c.set_xlabel(f"step k  (T = {pb.dt:g} s)")
+    ax_c.set_ylabel(r"$\kappa_k$ [1/m]")
+    ax_c.legend(handles=handles, loc="upper left", ncol=2, fontsize=8)
+    _plot_constraint(ax_d, pb, _constraint_series(solved, methods), "(d) constraint function (closed-loop belief)")
+    fig.suptitle(f"Fig. 4  Curved reference with one static obstacle ({sc.name}, p = {pb.p:g})")
+    _fit_rows(fig, gs, [[ax_a, ax_b], 4.2], legend=legend, note=_ellipse_note(pb.p))
+    return fig
+
+
+def _fig5(plt, solved):
+    """Dynamic obstacle: all methods, the obstacle's prediction, time-matched snapshots."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, Patch, Polygon
+    from cilqg.geometry import oriented_box
+    methods = [m for m in ("cilqg", "gbsp", "cilqr", "open-cilqg") if m in solved.plans]
+    pb, sc = solved.problem, solved.scenario
+    r2 = ellipse_radius2(pb.p)
+    N = pb.horizon
+    fig, gs = _gs_figure(plt, (11, 10), [1.0, 1.0, 1.0], ncols=2)
+    ax_a = fig.add_subplot(gs[0, :])
+    ax_b = fig.add_subplot(gs[1, :])
+    ax_c, ax_d = fig.add_subplot(gs[2, 0]), fig.add_subplot(gs[2, 1])
+    marks = list(range(0, N + 1, 10))
+    # (a) overview
+    legend = []
+    stride = 3
+    pts = [_topdown_panel(ax_a, solved, methods, stride, legend=legend)]
+    for m in methods:
+        st = _style(m)
+        X = solved.plans[m].states
+        ax_a.plot(X[marks, 0], X[marks, 1], "o", color=st["color"], mec="k", mew=0.5, ms=4.5, zorder=7)
+    if "cilqg" in methods:  # step labels on CILQG's path
+        for k in marks:
+            ax_a.annotate(f"{k}", solved.plans["cilqg"].states[k, :2], xytext=(0, -7), textcoords="offset points",
+                          ha="center", va="top", fontsize=7.5, color=_style("cilqg")["color"], zorder=7)
+    pts.append(_draw_moving(ax_a, pb, _steps(N, stride), r2, legend, marks=marks))
+    legend.append(Line2D([], [], ls="none", marker="o", color="0.6", mec="k", mew=0.5, ms=4.5,
+                         label=f"k = {', '.join(map(str, marks))} (squares: obstacle)"))
+    pts = np.vstack(pts)
+    _set_limits(ax_a, pts, pad=1.0, ylim=(pts[:, 1].min() - 1.0, pts[:, 1].max() + 1.5))
+    _topdown_labels(ax_a, f"(a) plans with p = {pb.p:g} ellipses (closed-loop belief, every {stride} steps) and "
+                          "the obstacle's prediction")
+    # (b) time-matched snapshots around CILQG's tightest step
+    ref_m = "cilqg" if "cilqg" in methods else methods[0]
+    cf = constraint_function(pb, solved.plans[ref_m].states, solved.closed[ref_m])
+    k_star = int(np.argmax(cf)) + 1
+    snaps = sorted({min(max(k_star + d, 0), N) for d in (-8, 0, 8)})
+    pts = []
+    for k, alpha in zip(snaps, np.linspace(0.4, 1.0, len(snaps))):
+        for j in range(pb.mov_mean.shape[0]):
+            mean, eta = pb.mov_mean[j], float(pb.mov_margin[j])
+            ob = sc.moving_obstacles[j] if j < len(sc.moving_obstacles) else None
+            if ob is not None:
+                box = oriented_box(mean[k, 0], mean[k, 1], _headings(mean)[k], ob.length, ob.width)
+                ax_b.add_patch(Polygon(box, closed=True, fc=MOVING_COLOR, ec="none", alpha=0.5 * alpha, zorder=3))
+            e = ellipse_points(mean[k], pb.mov_cov[j, k], r2)
+            ax_b.fill(e[:, 0], e[:, 1], fc=MOVING_COLOR, alpha=0.12 * alpha, ec="none", zorder=3)
+            ax_b.plot(e[:, 0], e[:, 1], color=MOVING_COLOR, lw=1.1, alpha=alpha, zorder=3)
+            ax_b.add_patch(Circle(mean[k], eta, fill=False, ec=MOVING_COLOR, ls=(0, (2, 2)), lw=0.9, alpha=alpha,
+                                  zorder=3))
+            top = max(mean[k, 1] + eta, e[:, 1].max())
+            ax_b.text(mean[k, 0], top + 0.3, f"k = {k}", ha="center", va="bottom", fontsize=9, color=MOVING_COLOR)
+            pts += [e, mean[k][None] + [[eta, eta + 1.2], [-eta, -eta]]]
+        low = np.inf
+        for m in methods:
+            st = _style(m)
+            X = solved.plans[m].states
+            e = ellipse_points(X[k, :2], solved.closed[m][k, :2, :2], r2)
+            ax_b.fill(e[:, 0], e[:, 1], fc=st["color"], alpha=0.15 * alpha, ec="none", zorder=st["zorder"])
+            ax_b.plot(e[:, 0], e[:, 1], color=st["color"], lw=1.3, alpha=alpha, zorder=st["zorder"])
+            box = oriented_box(X[k, 0], X[k, 1], X[k, 3], sc.vehicle_length, sc.vehicle_width)
+            ax_b.add_patch(Polygon(box, closed=True, fill=False, ec=st["color"], lw=0.8, alpha=alpha,
+                                   zorder=st["zorder"]))
+            pts += [e, box]
+            ref_x = solved.plans[ref_m].states[k, 0]
+            if m == ref_m:  # label under the group
+                low = min(e[:, 1].min(), box[:, 1].min())
+                ax_b.text(X[k, 0], low - 0.3, f"k = {k}", ha="center", va="top", fontsize=9, color=st["color"])
+                pts.append(np.array([[X[k, 0], low - 1.3]]))
+            elif abs(X[k, 0] - ref_x) > sc.vehicle_length:  # a method far from the group: label above it
+                high = max(e[:, 1].max(), box[:, 1].max())
+                ax_b.text(X[k, 0], high + 0.25, f"k = {k}", ha="center", va="bottom", fontsize=9, color=st["color"])
+                pts.append(np.array([[X[k, 0], high + 1.2]]))
+    for m in methods:
+        st = _style(m)
+        X = solved.plans[m].states
+        ax_b.plot(X[:, 0], X[:, 1], color=st["color"], lw=0.9, alpha=0.6, zorder=st["zorder"])
+    for j in range(pb.mov_mean.shape[0]):
+        ax_b.plot(pb.mov_mean[j, :, 0], pb.mov_mean[j, :, 1], color=MOVING_COLOR, lw=0.9, alpha=0.6, zorder=2)
+    _draw_reference(ax_b, sc, pb)
+    legend.append(Patch(fill=False, ec="0.3", lw=0.8, label="ego footprint (b)"))
+    legend.append(Patch(fc=MOVING_COLOR, alpha=0.5, ec="none", label="obstacle footprint (b)"))
+    legend.append(Line2D([], [], color=MOVING_COLOR, lw=0.9, ls=(0, (2, 2)), label=r"obstacle margin $\eta$"))
+    pts = np.vstack(pts)
+    _set_limits(ax_b, pts, pad=1.0)
+    _topdown_labels(ax_b, f"(b) time-matched snapshots at k = {', '.join(map(str, snaps))} "
+                          f"(k = {k_star}: {_label(ref_m)}'s tightest step)")
+    _plot_speed(ax_c, pb, solved.plans, methods, "(c) speed profile")
+    _plot_constraint(ax_d, pb, _constraint_series(solved, methods), "(d) constraint function (closed-loop belief)")
+    fig.suptitle(f"Fig. 5  Dynamic obstacle ({sc.name}, p = {pb.p:g})")
+    _fit_rows(fig, gs, [[ax_a], [ax_b], 3.6], legend=legend, legend_ncol=5)
+    return fig
+
+
+def build_figure(name, solved):
+    """The matplotlib figure ``name`` (a file name of `FIGURES`) from a solved scenario."""
+    plt = _pyplot()
+    builder = {f: b for f, _, b in FIGURES}[name]
+    with plt.rc_context(_RC):
+        return globals()[builder](plt, solved)
+
+
+def write_figure(name, solved, out_dir):
+    plt = _pyplot()
+    path = os.path.join(out_dir, name)
+    with plt.rc_context(_RC):
+        fig = build_figure(name, solved)
+        try:
+            _save_figure(fig, path)
+        finally:
+            plt.close(fig)
+    return path
+
+
+# ============================================================================ the subcommand
+def add_figures_arguments(p):
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                   help=f"folder for the PNGs and figures.json (default {DEFAULT_OUT})")
+    p.add_argument("--scenarios", metavar="A,B,...",
+                   help="comma-separated built-in scenario names (default: all); a figure is drawn when its "
+                        "scenario is selected")
+
+
+def _scenario_names(text):
+    from scenarios.loader import builtin_names
+    from .cli import UsageError
+    known = builtin_names()
+    if text is None:
+        return list(known)
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise UsageError("--scenarios: no scenario given")
+    for name in names:
+        if name not in known:
+            raise UsageError(f"unknown scenario {name!r} (choose from {', '.join(known)})")
+    return list(dict.fromkeys(names))
+
+
+def _table(results):
+    from cilqg.problem import METHODS
+    lines = [f"{'scenario':14s} {'method':11s} {'status':15s} {'solve_ms':>9s} {'chance':>8s} {'control':>8s} "
+             f"{'v_min':>6s}"]
+    for sc_name, per in results.items():
+        for m in METHODS:
+            if m not in per:
+                continue
+            r = per[m]
+            lines.append(f"{sc_name:14s} {m:11s} {r['status']:15s} {r['solve_ms']:9.2f} {r['chance_margin']:+8.3f} "
+                         f"{r['control_margin']:+8.4f} {r['min_speed']:6.2f}")
+    return "\n".join(lines)
+
+
+def run_figures(args):
+    from scenarios.loader import load
+    from .cli import UsageError
+    names = _scenario_names(args.scenarios)
+    out = args.out
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot create the folder ({err.strerror})") from None
+    if not os.access(out, os.W_OK):
+        raise UsageError(f"--out {out}: folder is not writable")
+
+    scenarios = {n: load(n) for n in names}
+    _warm_up(scenarios[names[0]])
+    by_file_name = {n: solve_scenario(sc) for n, sc in scenarios.items()}
+
+    written = []
+    for fname, sc_name, _ in FIGURES:
+        if sc_name in by_file_name:
+            written.append(write_figure(fname, by_file_name[sc_name], out))
+    results = {n: s.summary for n, s in by_file_name.items()}
+    doc = {"p": {n: s.problem.p for n, s in by_file_name.items()},
+           "figures": [os.path.basename(w) for w in written], "results": results}
+    json_path = os.path.join(out, "figures.json")
+    _save_text(json.dumps(doc, indent=2) + "\n", json_path)
+
+    print(_table(results))
+    print("chance/control: largest chance-constraint value with the closed-loop belief (<= 0: holds as planned)")
+    for w in written + [json_path]:
+        print(f"wrote {w}")
+    if not written:
+        print("no figure uses the selected scenarios (figures: "
+              + ", ".join(f"{f} <- {s}" for f, s, _ in FIGURES) + ")")
+    return 0

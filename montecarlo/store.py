@@ -1,0 +1,301 @@
+"""The results store of a validation campaign: one SQLite file per run directory (stdlib `sqlite3`).
+
+Layout (``DIR/campaign.sqlite``, `STORE_FILENAME`; WAL journal, ``synchronous=NORMAL``)::
+
+    run(key TEXT PRIMARY KEY, value TEXT)            -- JSON values, see `RUN_KEYS`
+    episodes(method, idx, status, error, steps, any_violation, any_collision,
+             any_control_violation, elapsed_s, mcap, rrd)          PRIMARY KEY(method, idx)
+    steps(method, idx, k, t, true_state, estimate, cov, control, applied, state_margins,
+          control_margins, pred_mean, pred_cov, status, solve_ms, outer_iterations,
+          inner_iterations, collision, nees, fallback)             PRIMARY KEY(method, idx, k)
+
+* One transaction per episode (`Store.write_episode`): its episode row and all its step rows are
+  committed together, so a crash never leaves half an episode.  Rows are INSERTed, never
+  replaced: writing a finished episode twice is an error (`sqlite3.IntegrityError`).
+* Array columns are BLOBs of little-endian float64 (``np.asarray(a, "<f8").tobytes()``):
+  ``true_state``/``estimate`` (4,), ``cov`` (4, 4), ``control``/``applied`` (2,),
+  ``state_margins`` (C,) and ``control_margins`` (4,) (positive = violated, the order of
+  `montecarlo.records.StepRecord`), ``pred_mean`` (2,) the plan's predicted position one step
+  ahead (``plan_states[1, :2]``) and ``pred_cov`` (2, 2) its covariance (``plan_cov[1, :2, :2]``),
+  NaN when the step had no plan (fallback).  The plan of step ``k``'s row was made from the
+  belief at step ``k - 1``, so ``pred_mean``/``pred_cov`` predict the same row's ``true_state[:2]``
+  (calibration: predicted vs empirical spread).
+* ``status`` of an episode is ``"ok"`` or ``"error"`` (then ``error`` holds the traceback and the
+  step rows hold the steps it completed); of a step, the planner's status or ``"fallback"``.
+* ``mcap``/``rrd`` are NULL unless the episode was recorded; then they hold the file's path
+  relative to the run directory (set only once the file exists).
+* A NaN REAL (``solve_ms`` without a plan, ``nees``) is stored as NULL and read back as NaN.
+
+Readers (`Store.arrays`, `Store.summary`) work on one method at a time and never hold more.
+Column ``k`` of every ``(E, K, ...)`` array is closed-loop step ``k`` (``k = 1 .. K-1``; column 0,
+the initial state before any control, holds no record and is never ``valid``), row ``e`` the
+episode ``index[e]`` (sorted).  This API is stable: other modules (the report) read it.
+"""
+import json
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+
+from .records import EPISODE_OK
+
+__all__ = ["STORE_FILENAME", "RUN_KEYS", "SUMMARIZE_KEYS", "Store", "store_path", "has_store"]
+
+STORE_FILENAME = "campaign.sqlite"
+STORE_VERSION = 1
+
+#: Keys `montecarlo.campaign` writes into the ``run`` table (JSON values).
+RUN_KEYS = ("scenario_name", "scenario_text", "scenario_sha256", "scenario_source", "seed", "package_version",
+            "methods", "episodes", "p", "horizon", "dt", "state_names", "created", "machine", "argv",
+            "log_policy")
+
+#: The keys of `Store.arrays` that are the array arguments of `montecarlo.stats.summarize`.
+SUMMARIZE_KEYS = ("episodes_ok", "state_viol", "valid", "control_viol", "collision", "nees", "solve_ms")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS run (key TEXT PRIMARY KEY, value TEXT);
+CREATE TABLE IF NOT EXISTS episodes (
+    method TEXT, idx INTEGER, status TEXT, error TEXT, steps INTEGER, any_violation INTEGER,
+    any_collision INTEGER, any_control_violation INTEGER, elapsed_s REAL, mcap TEXT, rrd TEXT,
+    PRIMARY KEY (method, idx));
+CREATE TABLE IF NOT EXISTS steps (
+    method TEXT, idx INTEGER, k INTEGER, t REAL, true_state BLOB, estimate BLOB, cov BLOB, control BLOB,
+    applied BLOB, state_margins BLOB, control_margins BLOB, pred_mean BLOB, pred_cov BLOB, status TEXT,
+    solve_ms REAL, outer_iterations INTEGER, inner_iterations INTEGER, collision INTEGER, nees REAL,
+    fallback INTEGER, PRIMARY KEY (method, idx, k));
+"""
+
+_EPISODE_COLS = ("method", "idx", "status", "error", "steps", "any_violation", "any_collision",
+                 "any_control_violation", "elapsed_s", "mcap", "rrd")
+_STEP_COLS = ("method", "idx", "k", "t", "true_state", "estimate", "cov", "control", "applied", "state_margins",
+              "control_margins", "pred_mean", "pred_cov", "status", "solve_ms", "outer_iterations",
+              "inner_iterations", "collision", "nees", "fallback")
+_NAN2 = np.full(2, np.nan)
+_NAN22 = np.full((2, 2), np.nan)
+
+
+def store_path(path):
+    """The store file of ``path``: ``path`` itself if it names a ``.sqlite``/``.sqlite3``/``.db``
+    file, else the run directory's ``path/campaign.sqlite``."""
+    p = Path(path)
+    return p if p.suffix in (".sqlite", ".sqlite3", ".db") and not p.is_dir() else p / STORE_FILENAME
+
+
+def has_store(path):
+    """True if ``path`` (a run directory or a store file) holds a campaign store."""
+    return store_path(path).is_file()
+
+
+def _blob(a):
+    return np.asarray(a, "<f8").tobytes()
+
+
+def _real(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _prediction(rec):
+    """``(pred_mean (2,), pred_cov (2, 2))`` one step ahead of the step's plan; NaN without a plan."""
+    ps, pc = getattr(rec, "plan_states", None), getattr(rec, "plan_cov", None)
+    if ps is None or pc is None or len(ps) < 2 or len(pc) < 2:
+        return _NAN2, _NAN22
+    return np.asarray(ps, float)[1, :2], np.asarray(pc, float)[1, :2, :2]
+
+
+def step_row(method, index, rec):
+    """The ``steps`` row (a tuple in `_STEP_COLS` order) of `StepRecord` ``rec``."""
+    pm, pc = _prediction(rec)
+    return (method, int(index), int(rec.k), float(rec.t), _blob(rec.true_state), _blob(rec.estimate), _blob(rec.cov),
+            _blob(rec.control), _blob(rec.applied), _blob(rec.state_margins), _blob(rec.control_margins),
+            _blob(pm), _blob(pc), str(rec.status), _real(rec.solve_ms), int(rec.outer_iterations),
+            int(rec.inner_iterations), int(bool(rec.collision)), _real(rec.nees), int(bool(rec.fallback)))
+
+
+def _stack(blobs, width):
+    """``(n, width)`` float64 array from ``n`` BLOBs of ``width`` doubles each."""
+    if not blobs:
+        return np.zeros((0, width))
+    return np.frombuffer(b"".join(blobs), dtype="<f8").reshape(len(blobs), width).astype(float)
+
+
+class Store:
+    """A campaign's results store.  ``Store(path)`` opens an existing one (``path``: the run
+    directory or the ``.sqlite`` file; `FileNotFoundError` if there is none); ``create=True``
+    creates it (and its directory) if needed.  Use as a context manager or call `close`."""
+
+    def __init__(self, path, create=False):
+        self.path = store_path(path)
+        if not create and not self.path.is_file():
+            raise FileNotFoundError(f"no campaign store at {str(self.path)!r}")
+        if create:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(str(self.path), isolation_level=None, timeout=30.0)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        if create:
+            self._db.executescript(_SCHEMA)
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self):
+        if self._db is not None:
+            self._db.close()
+            self._db = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _transaction(self, statements):
+        """Run ``[(sql, rows_or_params, many)]`` in one IMMEDIATE transaction; all or nothing."""
+        db = self._db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            for sql, params, many in statements:
+                (db.executemany if many else db.execute)(sql, params)
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
+        db.execute("COMMIT")
+
+    # ------------------------------------------------------------------ run metadata
+    def write_run(self, meta):
+        """Set the run's metadata: every ``key: value`` of ``meta`` (JSON-serialisable) replaces
+        the stored value of that key; other keys are kept."""
+        rows = [(str(k), json.dumps(v, sort_keys=True)) for k, v in meta.items()]
+        self._transaction([("INSERT OR REPLACE INTO run (key, value) VALUES (?, ?)", rows, True)])
+
+    def run_meta(self):
+        """The run's metadata as a dict (JSON-decoded values)."""
+        return {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM run ORDER BY key")}
+
+    # ------------------------------------------------------------------ episodes
+    def write_episode(self, result, mcap=None, rrd=None):
+        """Commit `EpisodeResult` ``result`` (its episode row and all its step rows) in one
+        transaction.  ``mcap``/``rrd``: paths (relative to the run directory) of its recordings,
+        which must already exist.  A step's ``pred_mean``/``pred_cov`` come from its
+        ``plan_states``/``plan_cov`` (only rows 0 and 1 are read), NaN when they are None."""
+        m, i = str(result.method), int(result.index)
+        ep = (m, i, str(result.status), str(result.error or ""), len(result.steps), int(result.any_violation),
+              int(result.any_collision), int(result.any_control_violation), _real(result.elapsed_s),
+              None if mcap is None else str(mcap), None if rrd is None else str(rrd))
+        steps = [step_row(m, i, rec) for rec in result.steps]
+        self._transaction([
+            (f"INSERT INTO episodes ({', '.join(_EPISODE_COLS)}) VALUES ({', '.join('?' * len(_EPISODE_COLS))})",
+             ep, False),
+            (f"INSERT INTO steps ({', '.join(_STEP_COLS)}) VALUES ({', '.join('?' * len(_STEP_COLS))})",
+             steps, True),
+        ])
+
+    def set_episode_files(self, method, idx, mcap, rrd):
+        """Point episode ``(method, idx)`` at its recordings (paths relative to the run directory)."""
+        self._transaction([("UPDATE episodes SET mcap = ?, rrd = ? WHERE method = ? AND idx = ?",
+                            (None if mcap is None else str(mcap), None if rrd is None else str(rrd),
+                             str(method), int(idx)), False)])
+
+    def delete_episode(self, method, idx):
+        """Remove episode ``(method, idx)`` and its steps (one transaction); it then runs again on resume."""
+        key = (str(method), int(idx))
+        self._transaction([("DELETE FROM steps WHERE method = ? AND idx = ?", key, False),
+                           ("DELETE FROM episodes WHERE method = ? AND idx = ?", key, False)])
+
+    def finished(self, method):
+        """Indices of the finished episodes of ``method`` (status ok or error)."""
+        return {int(r[0]) for r in self._db.execute("SELECT idx FROM episodes WHERE method = ?", (str(method),))}
+
+    def methods(self):
+        """Methods that have at least one stored episode (sorted)."""
+        return [r[0] for r in self._db.execute("SELECT DISTINCT method FROM episodes ORDER BY method")]
+
+    def episode_rows(self, method=None):
+        """Episode rows as dicts (keys: the ``episodes`` columns), ordered by method and index."""
+        sql = f"SELECT {', '.join(_EPISODE_COLS)} FROM episodes"
+        cur = (self._db.execute(sql + " WHERE method = ? ORDER BY idx", (str(method),)) if method is not None
+               else self._db.execute(sql + " ORDER BY method, idx"))
+        return [dict(zip(_EPISODE_COLS, r)) for r in cur]
+
+    def step_rows(self, method=None):
+        """Raw step rows as dicts (BLOBs as bytes), ordered by method, index and step."""
+        sql = f"SELECT {', '.join(_STEP_COLS)} FROM steps"
+        cur = (self._db.execute(sql + " WHERE method = ? ORDER BY idx, k", (str(method),)) if method is not None
+               else self._db.execute(sql + " ORDER BY method, idx, k"))
+        return [dict(zip(_STEP_COLS, r)) for r in cur]
+
+    # ------------------------------------------------------------------ arrays
+    def arrays(self, method):
+        """All stored episodes of ``method`` as arrays (``E`` episodes, ``K`` = largest step + 1,
+        ``C`` state constraints; column ``k`` = step ``k``, see the module docstring):
+
+        * the arguments of `montecarlo.stats.summarize` (`SUMMARIZE_KEYS`): ``episodes_ok (E,)``,
+          ``state_viol (E, K, C)`` = state_margins > 0, ``valid (E, K)`` (step recorded),
+          ``control_viol (E, K, 4)`` = control_margins > 0, ``collision (E, K)``,
+          ``nees (E, K)``, ``solve_ms (E, K)``;
+        * for other readers: ``t (E, K)``, ``true_state (E, K, 4)``, ``pred_mean (E, K, 2)``,
+          ``pred_cov (E, K, 2, 2)``, ``inner_iterations``/``outer_iterations (E, K)`` int,
+          ``status (E, K)`` str (``""`` where not valid), ``index (E,)`` int.
+
+        Entries where ``valid`` is False are False/0/NaN/"".  ``C`` comes from the stored
+        margins, else from the run's ``state_names``.
+        """
+        m = str(method)
+        eps = self._db.execute("SELECT idx, status FROM episodes WHERE method = ? ORDER BY idx", (m,)).fetchall()
+        index = np.array([r[0] for r in eps], dtype=int)
+        ok = np.array([r[1] == EPISODE_OK for r in eps], dtype=bool)
+        rows = self._db.execute(
+            "SELECT idx, k, t, true_state, state_margins, control_margins, pred_mean, pred_cov, status, solve_ms, "
+            "outer_iterations, inner_iterations, collision, nees FROM steps WHERE method = ? ORDER BY idx, k",
+            (m,)).fetchall()
+        if rows:
+            C = len(rows[0][4]) // 8
+        else:
+            meta = self.run_meta()
+            C = len(meta.get("state_names") or [])
+        E = len(index)
+        K = (max(r[1] for r in rows) + 1) if rows else 1
+        col = list(zip(*rows)) if rows else [()] * 14
+        e = np.searchsorted(index, np.array(col[0], dtype=int))
+        k = np.array(col[1], dtype=int)
+
+        def grid(values, shape_tail, fill, dtype):
+            out = np.full((E, K) + shape_tail, fill, dtype=dtype)
+            if len(k):
+                out[e, k] = values
+            return out
+
+        def reals(c):
+            return np.array(col[c], dtype=float) if rows else np.zeros(0)
+
+        def ints(c):
+            return np.array(col[c], dtype=np.int64) if rows else np.zeros(0, np.int64)
+
+        valid = grid(True, (), False, bool)
+        return {
+            "episodes_ok": ok,
+            "state_viol": grid(_stack(col[4], C) > 0.0, (C,), False, bool),
+            "valid": valid,
+            "control_viol": grid(_stack(col[5], 4) > 0.0, (4,), False, bool),
+            "collision": grid(ints(12) != 0, (), False, bool),
+            "nees": grid(reals(13), (), np.nan, float),
+            "solve_ms": grid(reals(9), (), np.nan, float),
+            "t": grid(reals(2), (), np.nan, float),
+            "true_state": grid(_stack(col[3], 4), (4,), np.nan, float),
+            "pred_mean": grid(_stack(col[6], 2), (2,), np.nan, float),
+            "pred_cov": grid(_stack(col[7], 4).reshape(-1, 2, 2), (2, 2), np.nan, float),
+            "outer_iterations": grid(ints(10), (), 0, np.int64),
+            "inner_iterations": grid(ints(11), (), 0, np.int64),
+            "status": grid(np.array(col[8], dtype=object) if rows else np.zeros(0, object), (), "", object),
+            "index": index,
+        }
+
+    def summary(self, method, p=None, state_names=None, confidence=0.95):
+        """`montecarlo.stats.summarize` of ``method``'s stored episodes (``p`` and ``state_names``
+        default to the run's)."""
+        from .stats import summarize
+        meta = self.run_meta() if p is None or state_names is None else {}
+        a = self.arrays(method)
+        return summarize(**{key: a[key] for key in SUMMARIZE_KEYS},
+                         p=float(meta["p"] if p is None else p),
+                         state_names=meta.get("state_names") if state_names is None else state_names,
+                         confidence=confidence)
