@@ -60,7 +60,11 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("cilqg: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `cilqg bench | head`: the reader left, nothing to report
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from montecarlo.cli import main as _main  # the package's module, so its error classes are the ones raised
+    sys.exit(_main())

@@ -12,7 +12,13 @@ The drawings follow Sec. V of the paper:
   every method, except Open CILQG in Fig. 3, which shows its own open-loop covariance ``plan.cov``;
 * "constraint function": for each step ``k = 1..N`` the largest obstacle chance-constraint value
   ``g + Phi^-1(p) sqrt(dg Sigma dg^T)`` (`state_margins` without the speed bound), ``<= 0`` where all
-  of them hold as planned.
+  of them hold as planned; with the closed-loop belief, except in Fig. 3, where Open CILQG is shown
+  with its own covariance (solid) and with the closed-loop one (dotted).  The axis is cut at -5 m.
+
+Each ellipse is the 2-D p-region (radius ``sqrt(chi2_2^-1(p))`` = 2.80 standard deviations at
+p = 0.98) while each constraint is tightened by ``Phi^-1(p)`` = 2.05 standard deviations along its own
+gradient, so the ellipse of a plan that satisfies every chance constraint may still reach into a
+margin; the figures with static obstacles say so in a footnote.
 
 Figures (only those whose scenario is selected with ``--scenarios``):
 
@@ -29,7 +35,8 @@ Figures (only those whose scenario is selected with ``--scenarios``):
 =========================  ==============  ====================================================
 
 ``figures.json`` beside them: ``{"p": {scenario: p}, "figures": [file, ...], "results": {scenario:
-{method: {...}}}}`` where each result holds ``status``, ``solve_ms``, ``chance_margin`` and
+{method: {...}}}}`` where each result holds ``status``, ``solve_ms`` (one solve, after a discarded
+warm-up solve that loads the compiled kernels), ``chance_margin`` and
 ``control_margin`` (`plan_margins`: ``<= 0`` means every chance constraint holds as planned, with the
 closed-loop belief), ``min_speed`` and ``final_speed`` [m/s], ``cost``, ``outer_iterations``,
 ``inner_iterations`` and ``final_position`` [m].
@@ -219,7 +226,7 @@ def _draw_moving(ax, problem, steps, r2, legend=None, margin_steps=(), cmap_name
         pts.append(mean)
     if legend is not None and problem.mov_mean.shape[0]:
         legend.append(Line2D([], [], color=MOVING_COLOR, lw=1.0, marker="o", mfc="none", ms=6,
-                             label="moving obstacle: prediction, p-ellipses"))
+                             label="obstacle prediction, p-ellipses"))
         if len(margin_steps):
             legend.append(Line2D([], [], color=MOVING_COLOR, lw=0.8, ls=(0, (2, 2)), label=r"its margin $\eta$"))
     return np.vstack(pts) if pts else np.zeros((0, 2))
@@ -266,44 +273,74 @@ def _plot_speed(ax, problem, plans, methods, title, ref_speed=None):
 
 
 def _plot_constraint(ax, problem, series, title, floor=-5.0):
-    """``series``: list of (label, values (N,), colour, linestyle, zorder)."""
+    """``series``: list of (label, values (N,), colour, linestyle, zorder); values below ``floor`` are clipped."""
     from matplotlib.lines import Line2D
     k = np.arange(1, problem.horizon + 1)
     handles = []
     hi = 0.0
     lo = 0.0
     for label, vals, color, ls, z in series:
-        ax.plot(k, vals, color=color, ls=ls, lw=1.6 if ls == "-" else 1.2, zorder=z)
+        lw = 1.6 if ls == "-" else 1.3
+        ax.plot(k, vals, color=color, ls=ls, lw=lw, zorder=z)
         finite = vals[np.isfinite(vals)]
         if finite.size:
-            label = f"{label}: max {finite.max():+.3f}"
-        handles.append(Line2D([], [], color=color, ls=ls, lw=1.6 if ls == "-" else 1.2, label=label))
-        if finite.size:
+            label = f"{label}  {finite.max():+.3f}"
             hi, lo = max(hi, float(finite.max())), min(lo, float(finite.min()))
+        handles.append(Line2D([], [], color=color, ls=ls, lw=lw, label=label))
     top = hi + 0.15 * max(hi - max(lo, floor), 1.0)
     bottom = max(lo, floor) - 0.05 * (top - max(lo, floor))
-    ax.axhspan(0.0, top + 10.0, color=VIOLATION_COLOR, zorder=0)
+    ax.axhspan(0.0, top + 1e3 * (top - bottom), color=VIOLATION_COLOR, zorder=0)
     ax.axhline(0.0, color="k", lw=1.0, zorder=1)
-    handles.append(Line2D([], [], color="k", lw=1.0, label="0 (violated above)"))
     ax.set_ylim(bottom, top)
     ax.set_xlim(0, problem.horizon)
     ax.set_title(title)
     ax.set_xlabel(f"step k  (T = {problem.dt:g} s)")
-    ylabel = r"max$_i$ $g_i + \Phi^{-1}(p)\sqrt{\nabla g_i \Sigma_k \nabla g_i^{\top}}$ [m]"
-    ax.set_ylabel(ylabel)
-    if lo < floor:
-        ax.text(0.01, 0.015, f"clipped below {floor:g} m", transform=ax.transAxes, fontsize=7.5, color="0.35",
-                ha="left", va="bottom")
-    # the legend goes into the lower corner with the longest run of steps whose values all lie low
-    vals = np.vstack([np.where(np.isfinite(v), v, bottom) for _, v, _, _, _ in series])
-    free = np.all(vals < bottom + 0.45 * (top - bottom), axis=0)
-    lead = int(np.argmin(free)) if not free.all() else len(free)
-    trail = int(np.argmin(free[::-1])) if not free.all() else len(free)
-    if max(lead, trail) >= 0.3 * len(free):
-        ax.legend(handles=handles, loc="lower left" if lead >= trail else "lower right",
-                  bbox_to_anchor=(0.0, 0.06, 1.0, 0.94))
-    else:
-        ax.legend(handles=handles, loc="best")
+    ax.set_ylabel(r"max$_i$ $g_i + \Phi^{-1}(p)\sqrt{\nabla g_i \Sigma_k \nabla g_i^{\top}}$ [m]")
+    kw = {"title": "max over k [m]", "title_fontsize": 8, "fontsize": 8}
+    ax.legend(handles=handles, loc="best", **kw)  # replaced by a placement that fits the final layout
+    ax._place_legend = lambda: _place_constraint_legend(ax, [v for _, v, _, _, _ in series], handles, kw)
+    _place_constraint_legend(ax, [v for _, v, _, _, _ in series], handles, kw)
+
+
+def _place_constraint_legend(ax, values, handles, kw):
+    """Put the legend of a constraint-function panel into a corner no curve passes through.
+
+    A lower corner if one is free; else an upper corner (in the violated band), raising the top of the
+    axis as far as needed for the legend to clear the curves below it.
+    """
+    renderer = ax.figure.canvas.get_renderer()
+    leg = ax.legend(handles=handles, loc="upper left", **kw)
+    lb, ab = leg.get_window_extent(renderer), ax.get_window_extent(renderer)
+    w, h = lb.width / ab.width + 0.03, lb.height / ab.height + 0.04
+    bottom, top = ax.get_ylim()
+    span = top - bottom
+    x0, x1 = ax.get_xlim()
+    k = np.arange(1, len(values[0]) + 1)
+    vals = np.vstack([np.where(np.isfinite(v), v, bottom - 1.0) for v in values])
+    choices = []
+    for side in ("left", "right"):
+        lo_k, hi_k = (x0, x0 + w * (x1 - x0)) if side == "left" else (x1 - w * (x1 - x0), x1)
+        sel = (k >= lo_k - 1.0) & (k <= hi_k + 1.0)  # one step more: the segments into the corner
+        v = vals[:, sel]
+        if not np.any((v >= bottom) & (v <= bottom + h * span)):
+            choices.append((0, top, f"lower {side}"))
+        m = float(v.max()) if v.size else bottom
+        need = (m - h * bottom) / (1.0 - h) + 0.02 * span if h < 0.95 else np.inf
+        choices.append((1, max(top, need), f"upper {side}"))
+    rank, new_top, loc = min(choices, key=lambda c: (c[0], c[1]))
+    if new_top > top + 1.5 * span:
+        loc, new_top = "best", top
+    ax.set_ylim(bottom, new_top)
+    leg.remove()
+    anchor = (0.0, 0.0, 1.0, 1.0) if loc == "best" else (0.005, 0.01, 0.99, 0.98)
+    ax.legend(handles=handles, loc=loc, bbox_to_anchor=anchor, **kw)
+    for t in list(ax.texts):
+        if getattr(t, "_violated_label", False):
+            t.remove()
+    right = not loc.endswith("right")
+    t = ax.text(0.99 if right else 0.01, 0.985, "violated (> 0)", transform=ax.transAxes, fontsize=7.5,
+                color="#a93226", ha="right" if right else "left", va="top")
+    t._violated_label = True
 
 
 def _constraint_series(solved, methods, covs=None):
@@ -368,7 +405,8 @@ def plot_plan(scenario, problem, plans, path, stride=None, covariance="closed"):
     stride = stride or (2 if N <= 30 else 3)
     steps = _steps(N, stride)
     with plt.rc_context(_RC):
-        fig, ax = plt.subplots(figsize=(10, 5.5))
+        fig, gs = _gs_figure(plt, (10, 6), [1.0])
+        ax = fig.add_subplot(gs[0])
         legend = []
         _draw_static(ax, problem, legend)
         _draw_reference(ax, scenario, problem, legend)
@@ -388,12 +426,15 @@ def plot_plan(scenario, problem, plans, path, stride=None, covariance="closed"):
             if np.all(g.max(axis=0) >= lo) and np.all(g.min(axis=0) <= hi):
                 pts = np.vstack([pts, np.clip(g, lo - 4.0, hi + 4.0)])
         _set_limits(ax, pts, pad=1.0)
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        if (y1 - y0) / (x1 - x0) > 0.6:  # a tall view: a narrower figure
+            fig.set_size_inches(8, 6)
         name = scenario.name if scenario is not None else "plan"
         which = "closed-loop" if covariance == "closed" else "planned"
-        _topdown_labels(ax, f"{name}: planned mean positions and p = {problem.p:g} ellipses of the {which} belief "
+        _topdown_labels(ax, f"planned mean positions and p = {problem.p:g} ellipses of the {which} belief "
                             f"(every {stride} steps)")
-        ax.legend(handles=legend, loc="best")
-        fig.tight_layout()
+        _fit_rows(fig, gs, [[ax]], f"{name}: {', '.join(_label(m) for m in plans)}", legend=legend,
+                  legend_ncol=4)
         try:
             _save_figure(fig, path)
         finally:
@@ -443,51 +484,64 @@ def _gs_figure(plt, figsize, height_ratios, ncols=1, **kw):
     return fig, gs
 
 
-def _fit_rows(fig, gs, rows, legend=None, legend_ncol=6, note=None, iterations=3):
+def _fit_rows(fig, gs, rows, title, legend=None, legend_ncol=6, note=None, iterations=4):
     """Size the rows of ``gs`` so that equal-aspect top-down panels fill their slots, then `tight_layout`.
 
     ``rows``: per row either a height in inches or a list of top-down axes (the row gets the height the
-    tallest of them needs at its slot width, plus its title and labels).  ``legend``: handles of one
-    figure legend under the title; ``note``: a footnote (wrapped) under the panels.
+    tallest of them needs at its slot width, plus its title and labels).  ``title``: the figure title;
+    ``legend``: handles of one figure legend under it; ``note``: a footnote (wrapped) under the panels.
     """
     import textwrap
     width = fig.get_figwidth()
-    title_in = 0.5
+    title_in = 0.45
     handles = []
     for h in legend or ():
         if h.get_label() not in [x.get_label() for x in handles]:
             handles.append(h)
-    n_leg = -(-len(handles) // legend_ncol) if handles else 0
-    legend_in = 0.22 * n_leg
+    method_labels = tuple(_label(m) for m in METHOD_STYLE)
+    handles.sort(key=lambda h: not h.get_label().startswith(method_labels))  # methods first (stable)
+    ncol = min(legend_ncol, len(handles)) if handles else 1
+    n_leg = -(-len(handles) // ncol) if handles else 0
+    legend_in = 0.05 + 0.2 * n_leg if n_leg else 0.0
     note_lines = textwrap.wrap(note, 170) if note else []
-    note_in = 0.1 + 0.17 * len(note_lines) if note_lines else 0.0
-    deco = {}
+    note_in = 0.1 + 0.16 * len(note_lines) if note_lines else 0.0
+    extra = {i: 0.9 for i, row in enumerate(rows) if not isinstance(row, (int, float))}
+    topdown = [ax for i in extra for ax in rows[i]]
+    need = {}
     for _ in range(iterations):
         heights = []
         for i, row in enumerate(rows):
             if isinstance(row, (int, float)):
                 heights.append(float(row))
                 continue
-            need = 0.0
+            n_in = 0.0
             for ax in row:
                 slot = ax.get_position(original=True)
                 (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
-                need = max(need, slot.width * width * abs(y1 - y0) / abs(x1 - x0))
-            heights.append(need + deco.get(i, 0.85))
+                n_in = max(n_in, slot.width * width * abs(y1 - y0) / abs(x1 - x0))
+            need[i] = n_in
+            heights.append(n_in + extra[i])
         gs.set_height_ratios(heights)
         height = sum(heights) + title_in + legend_in + note_in
         fig.set_size_inches(width, height)
+        # lay out with free aspect (an equal-aspect box shrunk inside its slot misleads tight_layout)
+        for ax in topdown:
+            ax.set_aspect("auto")
         fig.tight_layout(rect=(0.0, note_in / height, 1.0, 1.0 - (title_in + legend_in) / height))
-        renderer = fig.canvas.get_renderer()
-        for i, row in enumerate(rows):  # measured decorations (title, labels) of the top-down rows
-            if not isinstance(row, (int, float)):
-                deco[i] = max((ax.get_tightbbox(renderer).height / fig.dpi
-                               - ax.get_position().height * height) for ax in row) + 0.15
+        for ax in topdown:
+            ax.set_aspect("equal", adjustable="box")
+        for i in extra:  # grow a row by what its slot lacks (tight_layout spends part of it on labels)
+            slot_in = rows[i][0].get_position(original=True).height * height
+            extra[i] = max(0.2, extra[i] + need[i] - slot_in)
+    for ax in fig.axes:  # legends placed for the final panel sizes
+        if hasattr(ax, "_place_legend"):
+            ax._place_legend()
     height = fig.get_figheight()
+    fig.text(0.5, 1.0 - 0.1 / height, title, ha="center", va="top", fontsize=13)
     if handles:
-        ncol = min(legend_ncol, len(handles))
         fig.legend(handles=_row_major(handles, ncol), loc="upper center", ncol=ncol, fontsize=8.5,
-                   bbox_to_anchor=(0.5, 1.0 - (title_in - 0.08) / height), frameon=False, borderaxespad=0.0)
+                   bbox_to_anchor=(0.5, 1.0 - title_in / height), frameon=False, borderaxespad=0.0,
+                   columnspacing=1.6, handletextpad=0.6)
     if note_lines:
         fig.text(0.5, 0.04 / height, "\n".join(note_lines), ha="center", va="bottom", fontsize=8, color="0.3")
 
@@ -554,8 +608,8 @@ def _fig2(plt, solved):
     _topdown_labels(ax_b, "(b) zoom on the gap (every 2 steps)")
     _plot_speed(ax_c, pb, solved.plans, methods, "(c) speed profile")
     _plot_constraint(ax_d, pb, _constraint_series(solved, methods), "(d) constraint function (closed-loop belief)")
-    fig.suptitle(f"Fig. 2  Two static obstacles ({sc.name}, p = {pb.p:g})")
-    _fit_rows(fig, gs, [[ax_a], [ax_b], 3.6], legend=legend, note=_ellipse_note(pb.p))
+    _fit_rows(fig, gs, [[ax_a], [ax_b], 3.6], f"Fig. 2  Two static obstacles ({sc.name}, p = {pb.p:g})",
+              legend=legend, note=_ellipse_note(pb.p))
     return fig
 
 
@@ -564,7 +618,7 @@ def _fig3(plt, solved):
     methods = [m for m in ("cilqg", "open-cilqg") if m in solved.plans]
     pb, sc = solved.problem, solved.scenario
     own = {"open-cilqg": solved.plans["open-cilqg"].cov} if "open-cilqg" in solved.plans else {}
-    labels = {"cilqg": "CILQG (closed-loop belief)", "open-cilqg": "Open CILQG (its open-loop belief)"}
+    labels = {"cilqg": "CILQG (closed-loop \u03a3)", "open-cilqg": "Open CILQG (its open-loop \u03a3)"}
     fig, gs = _gs_figure(plt, (11, 8), [1.0, 1.0], ncols=2)
     ax_a = fig.add_subplot(gs[0, :])
     ax_b, ax_c = fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[1, 1])
@@ -578,16 +632,16 @@ def _fig3(plt, solved):
     for m in methods:
         st = _style(m)
         cov = own.get(m, solved.closed[m])
-        series.append((labels[m].replace(" belief", ""), constraint_function(pb, solved.plans[m].states, cov),
+        series.append((labels[m].replace("its ", ""), constraint_function(pb, solved.plans[m].states, cov),
                        st["color"], "-", st["zorder"]))
     if "open-cilqg" in methods:
         st = _style("open-cilqg")
-        series.append(("Open CILQG (closed-loop)",
+        series.append(("Open CILQG (closed-loop \u03a3)",
                        constraint_function(pb, solved.plans["open-cilqg"].states, solved.closed["open-cilqg"]),
                        st["color"], ":", st["zorder"]))
     _plot_constraint(ax_c, pb, series, "(c) constraint function")
-    fig.suptitle(f"Fig. 3  Closed-loop and open-loop CILQG ({sc.name}, p = {pb.p:g})")
-    _fit_rows(fig, gs, [[ax_a], 3.6], legend=legend, legend_ncol=5)
+    _fit_rows(fig, gs, [[ax_a], 3.6], f"Fig. 3  Closed-loop and open-loop CILQG ({sc.name}, p = {pb.p:g})",
+              legend=legend, legend_ncol=5)
     return fig
 
 
@@ -663,8 +717,9 @@ def _fig4(plt, solved):
     ax_c.set_ylabel(r"$\kappa_k$ [1/m]")
     ax_c.legend(handles=handles, loc="upper left", ncol=2, fontsize=8)
     _plot_constraint(ax_d, pb, _constraint_series(solved, methods), "(d) constraint function (closed-loop belief)")
-    fig.suptitle(f"Fig. 4  Curved reference with one static obstacle ({sc.name}, p = {pb.p:g})")
-    _fit_rows(fig, gs, [[ax_a, ax_b], 4.2], legend=legend, note=_ellipse_note(pb.p))
+    _fit_rows(fig, gs, [[ax_a, ax_b], 4.2],
+              f"Fig. 4  Curved reference with one static obstacle ({sc.name}, p = {pb.p:g})",
+              legend=legend, note=_ellipse_note(pb.p))
     return fig
 
 
@@ -696,7 +751,7 @@ def _fig5(plt, solved):
                           ha="center", va="top", fontsize=7.5, color=_style("cilqg")["color"], zorder=7)
     pts.append(_draw_moving(ax_a, pb, _steps(N, stride), r2, legend, marks=marks))
     legend.append(Line2D([], [], ls="none", marker="o", color="0.6", mec="k", mew=0.5, ms=4.5,
-                         label=f"k = {', '.join(map(str, marks))} (squares: obstacle)"))
+                         label=f"k = {', '.join(map(str, marks))} (\u25a0 obstacle)"))
     pts = np.vstack(pts)
     _set_limits(ax_a, pts, pad=1.0, ylim=(pts[:, 1].min() - 1.0, pts[:, 1].max() + 1.5))
     _topdown_labels(ax_a, f"(a) plans with p = {pb.p:g} ellipses (closed-loop belief, every {stride} steps) and "
@@ -733,15 +788,14 @@ def _fig5(plt, solved):
             ax_b.add_patch(Polygon(box, closed=True, fill=False, ec=st["color"], lw=0.8, alpha=alpha,
                                    zorder=st["zorder"]))
             pts += [e, box]
-            ref_x = solved.plans[ref_m].states[k, 0]
             if m == ref_m:  # label under the group
                 low = min(e[:, 1].min(), box[:, 1].min())
                 ax_b.text(X[k, 0], low - 0.3, f"k = {k}", ha="center", va="top", fontsize=9, color=st["color"])
                 pts.append(np.array([[X[k, 0], low - 1.3]]))
-            elif abs(X[k, 0] - ref_x) > sc.vehicle_length:  # a method far from the group: label above it
-                high = max(e[:, 1].max(), box[:, 1].max())
-                ax_b.text(X[k, 0], high + 0.25, f"k = {k}", ha="center", va="bottom", fontsize=9, color=st["color"])
-                pts.append(np.array([[X[k, 0], high + 1.2]]))
+            elif np.hypot(*(X[k, :2] - solved.plans[ref_m].states[k, :2])) > 2.5:  # away from the group
+                right = max(e[:, 0].max(), box[:, 0].max())
+                ax_b.text(right + 0.2, X[k, 1], f"k = {k}", ha="left", va="center", fontsize=9, color=st["color"])
+                pts.append(np.array([[right + 2.2, X[k, 1]]]))
     for m in methods:
         st = _style(m)
         X = solved.plans[m].states
@@ -758,8 +812,8 @@ def _fig5(plt, solved):
                           f"(k = {k_star}: {_label(ref_m)}'s tightest step)")
     _plot_speed(ax_c, pb, solved.plans, methods, "(c) speed profile")
     _plot_constraint(ax_d, pb, _constraint_series(solved, methods), "(d) constraint function (closed-loop belief)")
-    fig.suptitle(f"Fig. 5  Dynamic obstacle ({sc.name}, p = {pb.p:g})")
-    _fit_rows(fig, gs, [[ax_a], [ax_b], 3.6], legend=legend, legend_ncol=5)
+    _fit_rows(fig, gs, [[ax_a], [ax_b], 3.6], f"Fig. 5  Dynamic obstacle ({sc.name}, p = {pb.p:g})",
+              legend=legend, legend_ncol=6)
     return fig
 
 
@@ -837,14 +891,14 @@ def run_figures(args):
 
     scenarios = {n: load(n) for n in names}
     _warm_up(scenarios[names[0]])
-    by_file_name = {n: solve_scenario(sc) for n, sc in scenarios.items()}
+    solved = {n: solve_scenario(sc) for n, sc in scenarios.items()}
 
     written = []
     for fname, sc_name, _ in FIGURES:
-        if sc_name in by_file_name:
-            written.append(write_figure(fname, by_file_name[sc_name], out))
-    results = {n: s.summary for n, s in by_file_name.items()}
-    doc = {"p": {n: s.problem.p for n, s in by_file_name.items()},
+        if sc_name in solved:
+            written.append(write_figure(fname, solved[sc_name], out))
+    results = {n: s.summary for n, s in solved.items()}
+    doc = {"p": {n: s.problem.p for n, s in solved.items()},
            "figures": [os.path.basename(w) for w in written], "results": results}
     json_path = os.path.join(out, "figures.json")
     _save_text(json.dumps(doc, indent=2) + "\n", json_path)

@@ -63,6 +63,7 @@ def plan_summary(scenario, method):
     """Solve from the scenario's initial belief; the dict ``cilqg plan --json`` prints."""
     from cilqg.problem import closed_loop_covariance, control_margins, plan_margins, solve, state_margins
     problem = scenario.problem()
+    solve(problem, method)  # the process's first solve loads the compiled kernels: not part of the timing
     plan = solve(problem, method)
     chance, control = plan_margins(problem, plan)
     cov_closed = closed_loop_covariance(problem, plan.states, plan.controls)

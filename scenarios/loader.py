@@ -336,8 +336,10 @@ def _dataclass_table(top, key, cls):
     for name, f in fields.items():
         if name not in t.data:
             continue
-        if cls is Cost:
+        if cls is Cost or name == "backoff":
             out[name] = t.number(name, check=_NONNEGATIVE)
+        elif isinstance(f.default, bool):
+            out[name] = t.boolean(name)
         elif isinstance(f.default, int):
             out[name] = t.integer(name, check=_POSITIVE)
         elif name == "mu":
@@ -441,6 +443,12 @@ class _Table:
             raise ScenarioError(self.name(key), f"expected an integer, got {_toml_type(v)}")
         if check is not None and not check[0](v):
             raise ScenarioError(self.name(key), f"must be {check[1]}, got {v!r}")
+        return v
+
+    def boolean(self, key):
+        v = self._get(key, _REQUIRED)
+        if not isinstance(v, bool):
+            raise ScenarioError(self.name(key), f"expected true or false, got {_toml_type(v)}")
         return v
 
     # arrays

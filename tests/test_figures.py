@@ -1,0 +1,165 @@
+"""Tests of montecarlo.figures: plot_plan, ``cilqg figures`` and its helpers."""
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from cilqg.problem import METHODS, closed_loop_covariance, plan_margins, solve
+from montecarlo import cli, figures
+from scenarios.loader import builtin_names, load
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+FIGURE_FILES = [f for f, _, _ in figures.FIGURES]
+RESULT_KEYS = {"status", "solve_ms", "chance_margin", "control_margin", "min_speed", "final_speed", "cost",
+               "outer_iterations", "inner_iterations", "final_position"}
+
+
+def png_size(path):
+    """``(width, height)`` from a PNG's IHDR chunk."""
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC, f"{path.name} is not a PNG"
+    return struct.unpack(">II", data[16:24])
+
+
+def leftovers(folder):
+    return [p.name for p in folder.iterdir() if p.name.startswith(".") or p.name.endswith(".tmp")]
+
+
+# --------------------------------------------------------------------------- helpers
+def test_ellipse_radius_is_chi2_two_dof():
+    for p in (0.5, 0.9, 0.98):
+        assert figures.ellipse_radius2(p) == pytest.approx(-2.0 * np.log(1.0 - p), rel=1e-12)
+
+
+def test_grown_polygon_is_the_minkowski_sum_with_a_disc():
+    square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.0, 1.0]])
+    r = 0.5
+    g = figures.grown_polygon(square, r)
+    x, y = g[:, 0], g[:, 1]
+    area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    assert area == pytest.approx(2.0 + 2 * (2.0 + 1.0) * r + np.pi * r ** 2, rel=2e-3)
+    assert g.min(axis=0) == pytest.approx([-r, -r]) and g.max(axis=0) == pytest.approx([2 + r, 1 + r])
+    assert np.array_equal(figures.grown_polygon(square, 0.0), square)
+
+
+def test_constraint_function_matches_plan_margins():
+    sc = load("two-static")
+    problem = sc.problem()
+    for method in ("cilqg", "cilqr"):
+        plan = solve(problem, method)
+        cov = closed_loop_covariance(problem, plan.states, plan.controls)
+        cf = figures.constraint_function(problem, plan.states, cov)
+        assert cf.shape == (problem.horizon,)
+        assert cf.max() == pytest.approx(plan_margins(problem, plan)[0], abs=1e-12)
+
+
+# --------------------------------------------------------------------------- plot_plan
+def test_plot_plan_writes_a_png(tmp_path):
+    sc = load("dynamic")  # static-free, with a moving obstacle
+    problem = sc.problem()
+    plans = {m: solve(problem, m) for m in ("cilqg", "open-cilqg")}
+    out = tmp_path / "plan.png"
+    assert figures.plot_plan(sc, problem, plans, out) == out
+    w, h = png_size(out)
+    assert out.stat().st_size > 10_000 and w >= 1000 and h >= 300
+    assert leftovers(tmp_path) == []
+
+
+def test_plot_plan_static_scenario_and_own_covariance(tmp_path):
+    sc = load(builtin_names()[0])
+    problem = sc.problem()
+    out = tmp_path / "sub" / "plan.png"  # a missing folder is created
+    figures.plot_plan(sc, problem, {"cilqg": solve(problem, "cilqg")}, out, covariance="own")
+    assert out.stat().st_size > 10_000
+    with pytest.raises(ValueError):
+        figures.plot_plan(sc, problem, {}, tmp_path / "x.png", covariance="bogus")
+
+
+def test_a_failed_save_leaves_nothing(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    def broken_savefig(self, fh, **kw):
+        fh.write(PNG_MAGIC + b"half")
+        raise RuntimeError("disk full")
+
+    sc = load("two-static")
+    problem = sc.problem()
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", broken_savefig)
+    with pytest.raises(RuntimeError):
+        figures.plot_plan(sc, problem, {"cilqr": solve(problem, "cilqr")}, tmp_path / "plan.png")
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- cilqg figures
+@pytest.fixture(scope="module")
+def figures_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("figures")
+    rc = cli.main(["figures", "--out", str(out)])
+    return rc, out
+
+
+def test_figures_writes_the_four_pngs(figures_run):
+    rc, out = figures_run
+    assert rc == 0
+    for name in FIGURE_FILES:
+        path = out / name
+        assert path.exists(), name
+        assert path.stat().st_size > 10_000, name
+        w, h = png_size(path)
+        assert w >= 1200 and h >= 600, (name, w, h)
+    assert leftovers(out) == []
+
+
+def test_figures_json(figures_run):
+    _, out = figures_run
+    doc = json.loads((out / "figures.json").read_text())
+    assert set(doc) == {"p", "figures", "results"}
+    assert sorted(doc["figures"]) == sorted(FIGURE_FILES)
+    assert set(doc["results"]) == set(builtin_names())
+    for sc_name, per in doc["results"].items():
+        assert doc["p"][sc_name] == load(sc_name).p
+        assert set(per) == set(METHODS)
+        for method, r in per.items():
+            assert set(r) == RESULT_KEYS, (sc_name, method)
+            assert isinstance(r["status"], str)
+            assert r["solve_ms"] > 0 and r["min_speed"] >= 0
+            assert np.isfinite([r["chance_margin"], r["control_margin"]]).all()
+
+
+def test_figures_json_margins_agree_with_plan_margins(figures_run):
+    _, out = figures_run
+    r = json.loads((out / "figures.json").read_text())["results"]["two-static"]
+    problem = load("two-static").problem()
+    chance, control = plan_margins(problem, solve(problem, "cilqg"))
+    assert r["cilqg"]["chance_margin"] == pytest.approx(chance, abs=1e-9)
+    assert r["cilqg"]["control_margin"] == pytest.approx(control, abs=1e-9)
+
+
+def test_figures_for_a_subset_of_scenarios(tmp_path, capsys):
+    out = tmp_path / "new" / "dir"
+    assert cli.main(["figures", "--out", str(out), "--scenarios", "curved-static"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["fig4_curved_static.png", "figures.json"]
+    doc = json.loads((out / "figures.json").read_text())
+    assert list(doc["results"]) == ["curved-static"]
+    printed = capsys.readouterr().out
+    assert "curved-static" in printed and "open-cilqg" in printed
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--scenarios", "two-static,no-such-scenario"], "no-such-scenario"),
+    (["--scenarios", " , "], "no scenario"),
+])
+def test_bad_scenarios_exit_2(tmp_path, capsys, argv, needle):
+    out = tmp_path / "out"
+    assert cli.main(["figures", "--out", str(out)] + argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_out_is_a_file_exits_2(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert cli.main(["figures", "--out", str(f), "--scenarios", "dynamic"]) == 2
+    assert "not a folder" in capsys.readouterr().err
