@@ -272,7 +272,8 @@ def _iter_loky(tasks, jobs):
     with _worker_env(), parallel_config(backend="loky", inner_max_num_threads=1):
         gen = Parallel(n_jobs=jobs, return_as="generator_unordered")(delayed(_run_task)(t) for t in tasks)
         try:
-            yield from gen
+            for out in gen:  # not `yield from`: that would close gen outside the filter below
+                yield out
         finally:
             import warnings
             with warnings.catch_warnings():  # "tasks ... have been cancelled": intended on an interrupt
@@ -509,7 +510,7 @@ def _execute(store, run_dir, scenario_arg, plan, backend, dask, progress, on_epi
     from tqdm import tqdm
     bar = tqdm(total=n_total, initial=n_total - n_pending, unit="ep", file=sys.stderr, dynamic_ncols=True,
                disable=not (progress and sys.stderr.isatty()), smoothing=0.05)
-    if in_process:
+    if in_process or not tasks:
         stream = _iter_inprocess(tasks)
     elif dask is not None:
         stream = dask.iterate(tasks)

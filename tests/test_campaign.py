@@ -81,6 +81,26 @@ def test_dask_local_cluster_matches_loky(reference, tmp_path):
     assert_same_run(tmp_path / "run", res, reference)
 
 
+def test_dask_scheduler_address_records_in_the_parent(reference, tmp_path):
+    """With --scheduler the workers may not share our disk: the parent writes the recordings."""
+    pytest.importorskip("mcap")
+    import logging
+    from distributed import LocalCluster
+    out = tmp_path / "run"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster:
+        res = run_campaign(reference_scenario(reference), "gbsp", 3, None, 0, out, log="all", backend="dask",
+                           scheduler=cluster.scheduler_address, progress=False)
+    with Store(out) as st:
+        eps = st.episode_rows("gbsp")
+    assert [r["mcap"] for r in eps] == [f"episodes/gbsp-{i}.mcap" for i in range(3)]
+    assert all((out / r["mcap"]).is_file() for r in eps)
+    ref_eps, _ = rows(reference[0])
+    strip = lambda r: {k: v for k, v in r.items() if k not in TIMING | {"mcap", "rrd"}}  # noqa: E731
+    assert [strip(r) for r in eps] == [strip(r) for r in ref_eps if r["method"] == "gbsp"][:3]
+    assert res["methods"]["gbsp"]["episodes"] == 3
+
+
 # ------------------------------------------------------------------ interruption and resume
 def test_interrupted_then_resumed_equals_uninterrupted(reference, tmp_path, capsys):
     out = tmp_path / "run"
