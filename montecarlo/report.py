@@ -317,6 +317,12 @@ def _grid(plt, n, panel_w=6.0, panel_h=3.4, sharex=True, sharey=True):
     return fig, flat[:n]
 
 
+def _empty_note(ax, md):
+    if not md.ok.any():
+        ax.text(0.5, 0.5, f"no successful episode ({len(md.ok)} failed)", ha="center", va="center",
+                transform=ax.transAxes, color="0.3")
+
+
 def _step_times(K, dt):
     return np.arange(K) * float(dt)
 
@@ -348,18 +354,34 @@ def plot_violation(data, p, dt, path):
             ax.set_ylabel("violation rate [-]")
             ymax = 2.0 * target
             if np.any(has):
-                ymax = max(ymax, float(np.nanmax(hi[has])), float(np.nanmax(upper[has])))
+                # scale to the steps most episodes reach; the few long episodes' wide bands may clip
+                dense = has & (n >= 0.25 * n.max())
+                ymax = max(ymax, float(np.nanmax(hi[dense])), float(np.nanmax(upper[dense])))
             ax.set_ylim(0.0, min(1.0, ymax) * 1.55)   # the upper third for the legend
+            extra, leg_ax = [], ax
+            if np.any(has) and n[has].min() < n[has].max():
+                tw = ax.twinx()
+                tw.step(t[has], n[has], where="mid", color="0.5", lw=1.0, ls=(0, (1, 1)))
+                tw.set_ylim(0.0, n.max() / 0.6)   # below the legend
+                leg_ax = tw
+                tw.set_ylabel("episodes reaching step k [-]", color="0.4")
+                tw.tick_params(axis="y", colors="0.4")
+                tw.grid(False)
+                extra.append(Line2D([], [], color="0.5", lw=1.0, ls=(0, (1, 1)),
+                                    label="episodes reaching step k (right axis)"))
             handles = [
-                Line2D([], [], color=md.color, lw=1.8, label="max over constraints, per step"),
-                Patch(fc=md.color, alpha=0.22, label="its two-sided 95% interval (Clopper–Pearson)"),
+                Line2D([], [], color=md.color, lw=1.8, label="observed rate, max over constraints"),
+                Patch(fc=md.color, alpha=0.22, label="two-sided 95% interval (Clopper–Pearson)"),
                 Line2D([], [], color=md.color, lw=1.1, ls="--",
-                       label=f"its one-sided upper bound, Šidák-corrected over {vd['pairs']} pairs"),
+                       label=f"one-sided upper bound, Šidák over {vd['pairs']} pairs"),
                 Line2D([], [], color=TARGET_COLOR, lw=1.6, ls=":", label=f"target 1 − p = {target:.3g}"),
             ]
             if worst:
-                handles.append(Line2D([], [], color="k", marker="o", ls="", ms=4, label="worst (constraint, step) pair"))
-            ax.legend(handles=handles, loc="upper left", ncol=2, fontsize=7.5)
+                handles.append(Line2D([], [], color="k", marker="o", ls="", ms=4,
+                                      label="worst (constraint, step) pair"))
+            leg_ax.legend(handles=handles + extra, loc="upper left", fontsize=7.5)
+            ax.tick_params(labelbottom=True)
+            _empty_note(ax, md)
         fig.suptitle("State-constraint violation rate per closed-loop step (true state; y-axes differ per panel)")
         return _save(fig, path)
 
@@ -396,6 +418,10 @@ def plot_fan(data, scenario, path, max_paths=MAX_FAN_PATHS, seed=0):
         for e in bad + good:
             xy = md.a["true_state"][e][md.a["valid"][e]][:, :2]
             pts.append(xy)
+    if scenario is not None:
+        for mo in scenario.moving_obstacles:
+            mp, _ = mo.nominal(np.linspace(0.0, scenario.dt * max(1, scenario.episode_steps), 50))
+            pts.append(mp)
     allpts = np.concatenate(pts) if pts else np.zeros((0, 2))
     if scenario is not None and allpts.size == 0:
         allpts = np.asarray(scenario.initial_mean[:2], float)[None]
@@ -403,17 +429,19 @@ def plot_fan(data, scenario, path, max_paths=MAX_FAN_PATHS, seed=0):
         allpts = np.zeros((1, 2))
     lo, hi = allpts.min(axis=0), allpts.max(axis=0)
     ext = hi - lo
-    pad = np.maximum(3.0, 0.08 * ext.max())
+    pad = np.maximum(2.5, 0.04 * ext)
     lo, hi = lo - pad, hi + pad
     ext = hi - lo
-    panel_w = 11.0 if ext[0] > 2.0 * ext[1] else 6.0
+    wide = ext[0] > 2.0 * ext[1]
+    panel_w = 10.0 if wide else 5.8
     true_h = panel_w * ext[1] / ext[0]
     panel_h = float(np.clip(true_h, 2.4, 7.0))
     stretched = true_h < 2.4 * 0.999
-    cols = 1 if (len(data) == 1 or panel_w > 8) else 2
+    cols = 1 if (len(data) == 1 or wide) else 2
     rows = int(np.ceil(len(data) / cols))
     with plt.rc_context(_RC):
-        fig, axes = plt.subplots(rows, cols, figsize=(panel_w * cols, (panel_h + 0.9) * rows + 0.9), squeeze=False,
+        size = (panel_w * cols + (3.0 if wide else 0.0), (panel_h + 0.9) * rows + 0.9)
+        fig, axes = plt.subplots(rows, cols, figsize=size, squeeze=False,
                                  layout="constrained")
         flat = list(axes.ravel())
         for ax in flat[len(data):]:
@@ -434,32 +462,48 @@ def plot_fan(data, scenario, path, max_paths=MAX_FAN_PATHS, seed=0):
                 if scenario.obstacles:
                     handles += [Patch(fc=OBSTACLE_COLOR, label="static obstacle"),
                                 Patch(fc=MARGIN_COLOR, label="its safety margin η")]
+                t_end = scenario.dt * max(1, scenario.episode_steps)
                 for mo in scenario.moving_obstacles:
-                    tt = np.linspace(0.0, scenario.dt * max(1, scenario.episode_steps), 200)
-                    mp, _ = mo.nominal(tt)
-                    ax.plot(mp[:, 0], mp[:, 1], color=OBSTACLE_COLOR, lw=1.2, ls="-.", zorder=2.2)
+                    mp, _ = mo.nominal(np.linspace(0.0, t_end, 200))
+                    ax.plot(mp[:, 0], mp[:, 1], color=OBSTACLE_COLOR, lw=1.8, ls="-.", zorder=2.2)
+                    tm = np.arange(0.0, t_end + 1e-9, 2.0)
+                    mk, _ = mo.nominal(tm)
+                    ax.plot(mk[:, 0], mk[:, 1], "s", color=OBSTACLE_COLOR, ms=4, zorder=2.3)
+                    for tt, q in zip(tm, mk):
+                        ax.annotate(f"{tt:g} s", q, xytext=(0, 5), textcoords="offset points", ha="center",
+                                    fontsize=7, color=OBSTACLE_COLOR)
                 if scenario.moving_obstacles:
-                    handles.append(Line2D([], [], color=OBSTACLE_COLOR, lw=1.2, ls="-.",
-                                          label="moving obstacle: mean path during the episode"))
+                    handles.append(Line2D([], [], color=OBSTACLE_COLOR, lw=1.8, ls="-.", marker="s", ms=4,
+                                          label="moving obstacle: mean path\n(squares: its position at t)"))
                 ax.plot(ref[:, 0], ref[:, 1], ls="--", color=REFERENCE_COLOR, lw=1.1, zorder=2.5)
                 handles.append(Line2D([], [], ls="--", color=REFERENCE_COLOR, lw=1.1, label="reference"))
             bad, good = sel[md.name]
             segs_good = [md.a["true_state"][e][md.a["valid"][e]][:, :2] for e in good]
             segs_bad = [md.a["true_state"][e][md.a["valid"][e]][:, :2] for e in bad]
-            alpha = float(np.clip(12.0 / max(1, len(good)), 0.12, 0.6))
-            ax.add_collection(LineCollection(segs_good, colors=md.color, linewidths=0.7, alpha=alpha, zorder=3))
-            ax.add_collection(LineCollection(segs_bad, colors=VIOLATION_COLOR, linewidths=1.2, alpha=0.9, zorder=5))
+            alpha = float(np.clip(25.0 / max(1, len(good)), 0.18, 0.7))
+            ax.add_collection(LineCollection(segs_good, colors=md.color, linewidths=0.8, alpha=alpha, zorder=3))
+            alpha = float(np.clip(25.0 / max(1, len(bad)), 0.3, 0.8))
+            ax.add_collection(LineCollection(segs_bad, colors=VIOLATION_COLOR, linewidths=0.9, alpha=alpha, zorder=5))
+            vxy = [md.a["true_state"][e][md.a["valid"][e] & md.a["state_viol"][e].any(axis=1)][:, :2] for e in bad]
+            if vxy:
+                vxy = np.concatenate(vxy)
+                ax.plot(vxy[:, 0], vxy[:, 1], "o", color="#7b0000", ms=2.2, mew=0, zorder=5.5)
             n_ok = int(md.ok.sum())
             n_viol = int(md.a["state_viol"][md.ok].any(axis=(1, 2)).sum())
-            handles.append(Line2D([], [], color=md.color, lw=1.0, label=f"episode without violation ({len(good)} drawn)"))
+            handles.append(Line2D([], [], color=md.color, lw=1.0,
+                                  label=f"episode without violation ({len(good)} drawn)"))
             handles.append(Line2D([], [], color=VIOLATION_COLOR, lw=1.4,
                                   label=f"episode with a violation ({len(bad)} drawn of {n_viol})"))
+            if n_viol:
+                handles.append(Line2D([], [], color="#7b0000", marker="o", ls="", ms=3, mew=0,
+                                      label="step with a violation"))
             col = md.a["collision"] & md.a["valid"]
             hit = [e for e in bad + good if col[e].any()]
             if hit:
                 cxy = np.array([md.a["true_state"][e][np.argmax(col[e])][:2] for e in hit])
-                ax.plot(cxy[:, 0], cxy[:, 1], "kx", ms=6, mew=1.6, zorder=6)
-                handles.append(Line2D([], [], color="k", marker="x", ls="", mew=1.6, label="first collision"))
+                ax.plot(cxy[:, 0], cxy[:, 1], "kx", ms=4.5, mew=1.0, zorder=6)
+                handles.append(Line2D([], [], color="k", marker="x", ls="", ms=4.5, mew=1.0,
+                                      label=f"first collision of the footprint ({len(hit)} drawn)"))
             if scenario is not None:
                 x0 = np.asarray(scenario.initial_mean[:2])
                 ax.plot(*x0, marker="o", color="k", ms=4, zorder=6)
@@ -472,8 +516,11 @@ def plot_fan(data, scenario, path, max_paths=MAX_FAN_PATHS, seed=0):
             ax.set_title(f"{md.label}: {drawn} of {n_ok} episodes drawn, {n_viol} violate a state constraint")
             ax.set_xlabel("x [m]")
             ax.set_ylabel("y [m]" + ("  (axes not to scale)" if stretched else ""))
-            ax.legend(handles=handles, loc="upper left", fontsize=7.5, ncol=2 if panel_w > 8 else 1)
-        fig.suptitle("True closed-loop paths over the static obstacles")
+            if wide:   # legend beside the long, flat panel
+                ax.legend(handles=handles, loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7.5)
+            else:
+                ax.legend(handles=handles, loc="best", fontsize=7)
+        fig.suptitle("True closed-loop paths (x, y) of the episodes over the obstacles")
         return _save(fig, path)
 
 
@@ -511,7 +558,9 @@ def plot_nees(data, dt, path):
             ax.legend(handles=[Line2D([], [], color=md.color, lw=1.8, marker="o", ms=2.5, label="mean NEES at step k"),
                                Patch(fc="0.6", alpha=0.35, label="95% band of the mean, χ²(4 dof)"),
                                Line2D([], [], color="k", lw=1.0, ls=":", label="expected value 4")],
-                      loc="upper right")
+                      loc="best")
+            ax.tick_params(labelbottom=True)
+            _empty_note(ax, md)
         fig.suptitle("EKF consistency: NEES of the true state under the estimate (4 states)")
         return _save(fig, path)
 
@@ -521,29 +570,46 @@ def _solve_values(md):
     return md.a["solve_ms"][sel]
 
 
+def _cold_solves(md):
+    """Solve times of the first replan of every ok episode (no warm start: the paper's protocol)."""
+    out = []
+    for e in np.nonzero(md.ok)[0]:
+        ks = np.nonzero(md.a["valid"][e] & np.isfinite(md.a["solve_ms"][e]))[0]
+        if ks.size:
+            out.append(md.a["solve_ms"][e, ks[0]])
+    return np.asarray(out, float)
+
+
 def plot_solve(data, paper, path):
     plt = _pyplot()
     with plt.rc_context(_RC):
         fig, ax = plt.subplots(figsize=(9.0, 4.2), layout="constrained")
         allv = np.concatenate([_solve_values(md) for md in data] + [np.zeros(0)])
         allv = allv[allv > 0]
+        cut_note = ""
         if allv.size:
             lo, hi = allv.min(), allv.max()
+            cap = 5.0 * float(np.percentile(allv, 99.9))
+            if hi > cap:   # a few extreme outliers (e.g. kernel compilation) would squash the histogram
+                n_out = int(np.sum(allv > cap))
+                hi = cap
+                cut_note = f"; {n_out} replan(s) above {cap:.0f} ms not shown"
             if paper is not None:
                 lo, hi = min(lo, paper[0]), max(hi, paper[0])
-            bins = np.logspace(np.log10(lo * 0.9), np.log10(hi * 1.1), 60)
+            bins = np.logspace(np.log10(lo * 0.9), np.log10(hi * 1.1), 45)
             for md in data:
                 v = _solve_values(md)
                 v = v[v > 0]
                 if v.size:
                     w = np.full(v.size, 1.0 / v.size)
                     ax.hist(v, bins=bins, weights=w, histtype="step", lw=1.8, color=md.color,
-                            label=f"{md.label}: median {np.median(v):.2f} ms, p99 {np.percentile(v, 99):.2f} ms")
+                            label=f"{md.label}: median {np.median(v):.2f} ms, p99 {np.percentile(v, 99):.2f} ms, "
+                                  f"max {v.max():.0f} ms")
             ax.set_xscale("log")
         if paper is not None:
             ax.axvline(paper[0], color="k", ls="--", lw=1.2,
                        label=f"paper Table I, CILQG: {paper[0]:.2f} ± {paper[1]:.2f} ms (C++, other machine, cold)")
-        ax.set_xlabel("solve time per replan [ms] (log scale)")
+        ax.set_xlabel(f"solve time per replan [ms] (log scale{cut_note})")
         ax.set_ylabel("fraction of replans [-]")
         ax.set_title("Solve time of every closed-loop replan (warm-started)")
         ax.legend(loc="upper right")
@@ -556,18 +622,23 @@ def plot_iterations(data, path):
         fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.0), layout="constrained")
         for ax, key, what in ((axes[0], "inner_iterations", "inner (iLQR) iterations per replan, all outer loops"),
                               (axes[1], "outer_iterations", "outer (barrier) iterations per replan")):
-            vmax = 1
+            vmax, vcut = 1, 1
             for md in data:
                 sel = md.ok[:, None] & md.a["valid"]
-                vmax = max(vmax, int(md.a[key][sel].max()) if sel.any() else 1)
-            bins = np.arange(-0.5, vmax + 1.5, 1.0) if vmax <= 60 else np.linspace(-0.5, vmax + 0.5, 61)
+                if sel.any():
+                    vmax = max(vmax, int(md.a[key][sel].max()))
+                    vcut = max(vcut, int(np.ceil(np.percentile(md.a[key][sel], 99.5))))
+            bins = np.arange(-0.5, vmax + 1.5, 1.0)
             for md in data:
                 sel = md.ok[:, None] & md.a["valid"]
                 v = md.a[key][sel]
                 if v.size:
                     ax.hist(v, bins=bins, weights=np.full(v.size, 1.0 / v.size), histtype="step", lw=1.8,
                             color=md.color, label=f"{md.label}: mean {v.mean():.1f}, max {v.max()}")
-            ax.set_xlabel(what + " [-]")
+            cut = vcut + 2 < vmax
+            ax.set_xlim(-0.7, (vcut + 1.5) if cut else (vmax + 0.7))
+            ax.set_xlabel(what + " [-]" + ("\n(x-axis cut at the 99.5th percentile; the max is in the legend)"
+                                          if cut else ""))
             ax.set_ylabel("fraction of replans [-]")
             ax.legend(loc="upper right")
         axes[0].set_title("Inner iterations")
@@ -576,18 +647,19 @@ def plot_iterations(data, path):
         return _save(fig, path)
 
 
-def plot_calibration(data, cals, dt, path):
+def plot_calibration(data, cals, dt, p, path):
     plt = _pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     from scipy.stats import chi2
-    from .stats import nees_band
+    from .stats import clopper_pearson, nees_band
     with plt.rc_context(_RC):
-        fig, axes = plt.subplots(1, 2, figsize=(12.0, 4.4), layout="constrained")
+        fig, axes = plt.subplots(1, 2, figsize=(12.0, 4.6), layout="constrained")
         ax = axes[0]
         drawn = [md for md in data if cals[md.name]["n"] > 0]
         nmin = None
         K = max((len(cals[md.name]["per_step_n"]) for md in drawn), default=0)
+        vals = [2.0]
         if drawn and K:
             nk = np.min([np.pad(cals[md.name]["per_step_n"], (0, K - len(cals[md.name]["per_step_n"])))
                          for md in drawn], axis=0)
@@ -596,6 +668,7 @@ def plot_calibration(data, cals, dt, path):
             band = np.array([nees_band(2, int(n)) if n > 0 else (np.nan, np.nan) for n in nk])
             ax.fill_between(t[has], band[has, 0], band[has, 1], color="0.6", alpha=0.35, lw=0)
             nmin = int(nk[has].min()) if has.any() else None
+            vals += list(band[has].ravel())
         handles = []
         for md in drawn:
             c = cals[md.name]
@@ -603,35 +676,54 @@ def plot_calibration(data, cals, dt, path):
             t = _step_times(len(n), dt)
             h = n > 0
             ax.plot(t[h], m[h], color=md.color, lw=1.8, marker="o", ms=2.5)
+            vals += list(m[h])
             handles.append(Line2D([], [], color=md.color, lw=1.8, marker="o", ms=2.5,
                                   label=f"{md.label}: overall mean {c['mean']:.2f}"))
         ax.axhline(2.0, color="k", ls=":", lw=1.0)
         handles += [Patch(fc="0.6", alpha=0.35, label="95% band of the mean, χ²(2 dof)"
                           + (f", n ≥ {nmin}" if nmin else "")),
                     Line2D([], [], color="k", ls=":", lw=1.0, label="calibrated: 2")]
-        ax.set_yscale("log")
+        vals = np.asarray(vals, float)
+        vals = vals[np.isfinite(vals) & (vals > 0)]
+        log = vals.size and vals.max() / vals.min() > 10
+        if log:
+            ax.set_yscale("log")
+        else:
+            ax.set_ylim(0.0, vals.max() * 1.45)
         ax.set_xlabel("time t = k·dt [s]")
-        ax.set_ylabel("mean of rᵀP⁻¹r over episodes [-] (log)")
-        ax.set_title("Normalized squared residual of the one-step prediction")
+        ax.set_ylabel("mean of rᵀP⁻¹r over episodes [-]" + (" (log)" if log else ""))
+        ax.set_title("Normalized squared residual per step (> 2: over-confident)")
         ax.legend(handles=handles, loc="upper left")
+        ax.tick_params(labelbottom=True)
+
+        # tail calibration: how often the truth falls outside the predicted q-ellipse
         ax = axes[1]
-        xs = np.logspace(-3, 3, 400)
+        nominal = np.logspace(-3, np.log10(0.5), 25)
+        thr = chi2.ppf(1.0 - nominal, 2)
         for md in drawn:
-            d2 = np.sort(cals[md.name]["d2"])
-            ax.plot(np.clip(d2, 1e-3, 1e3), np.arange(1, d2.size + 1) / d2.size, color=md.color, lw=1.8,
-                    label=f"{md.label} (n = {d2.size})")
-        ax.plot(xs, chi2.cdf(xs, 2), color="k", ls="--", lw=1.2, label="χ²(2 dof): calibrated")
+            d2 = cals[md.name]["d2"]
+            k = (d2[None, :] > thr[:, None]).sum(axis=1)
+            frac = k / d2.size
+            lo, hi = clopper_pearson(k, d2.size, 0.95, "two")
+            ax.fill_between(nominal, np.maximum(lo, 1e-5), np.maximum(hi, 1e-5), color=md.color, alpha=0.15, lw=0)
+            ax.plot(nominal, np.where(k > 0, frac, np.nan), color=md.color, lw=1.8, marker="o", ms=2.5,
+                    label=f"{md.label} (n = {d2.size}): {np.mean(d2 > chi2.ppf(p, 2)):.4f} outside "
+                          f"the {p:g} ellipse")
+        ax.plot(nominal, nominal, color="k", ls="--", lw=1.2, label="calibrated (diagonal)")
+        ax.axvline(1.0 - p, color=TARGET_COLOR, ls=":", lw=1.4, label=f"1 − p = {1.0 - p:.3g}")
         ax.set_xscale("log")
-        ax.set_xlim(1e-3, 1e3)
-        ax.set_xlabel("rᵀP⁻¹r [-] (log)")
-        ax.set_ylabel("fraction of predictions ≤ value [-]")
-        ax.set_title("Distribution (right of the dashed curve: over-confident)")
-        ax.legend(loc="upper left")
+        ax.set_yscale("log")
+        ax.set_xlim(nominal[0], nominal[-1])
+        ax.set_ylim(5e-4, 1.0)
+        ax.set_xlabel("predicted probability outside the ellipse, 1 − q [-] (log)")
+        ax.set_ylabel("observed fraction outside [-] (log)")
+        ax.set_title("Tail: true position outside the predicted q-ellipse (shade: 95%)")
+        ax.legend(loc="upper left", fontsize=7.5)
         if not drawn:
             for a in axes:
                 a.text(0.5, 0.5, "no method predicts a position covariance", ha="center", va="center",
                        transform=a.transAxes)
-        fig.suptitle("Calibration: plan's predicted position N(mean, P) one step ahead vs the true position")
+        fig.suptitle("Calibration: the plan's predicted position N(mean, P) one step ahead vs the true position")
         return _save(fig, path)
 
 
@@ -640,10 +732,11 @@ def plot_worst(data, worst, dt, path):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     with plt.rc_context(_RC):
-        fig, axes = _grid(plt, len(data))
+        fig, axes = _grid(plt, len(data), sharey=False)
         for md, ax in zip(data, axes):
             mg = md.margins
-            per = np.nanmax(np.where(np.isfinite(mg), mg, -np.inf), axis=2) if mg.shape[2] else np.full(mg.shape[:2], np.nan)
+            per = (np.nanmax(np.where(np.isfinite(mg), mg, -np.inf), axis=2) if mg.shape[2]
+                   else np.full(mg.shape[:2], np.nan))
             per = np.where(np.isfinite(per), per, np.nan)[md.ok]
             K = per.shape[1]
             t = _step_times(K, dt)
@@ -666,11 +759,19 @@ def plot_worst(data, worst, dt, path):
                                       ls=styles[j % 3], label=f"episode {int(md.a['index'][e])}: max {value:+.2f} m"))
             ax.axhline(0.0, color="k", lw=1.0)
             handles.append(Line2D([], [], color="k", lw=1.0, label="constraint boundary g = 0"))
-            ax.set_title(f"{md.label}: worst episodes")
+            vals = [w[1] for w in worst[md.name]]
+            if vals:   # zoom on the boundary: the far-away part of the episodes says nothing
+                top = max(0.3, 1.3 * max(vals))
+                bottom = min(-2.0, 1.6 * min(vals), -1.5 * top)
+                ax.set_ylim(bottom, top)
+            ax.tick_params(labelbottom=True)
+            _empty_note(ax, md)
+            ax.set_title(f"{md.label}: the {len(worst[md.name])} episodes with the largest margin")
             ax.set_xlabel("time t = k·dt [s]")
             ax.set_ylabel("largest state margin g [m] (> 0 violated)")
-            ax.legend(handles=handles, loc="lower left", fontsize=7.5)
-        fig.suptitle("State-constraint margin of the worst episodes (true state, max over constraints)")
+            ax.legend(handles=handles, loc="best", fontsize=7.5)
+        fig.suptitle("State-constraint margin of the worst episodes (true state, max over constraints; "
+                     "y zoomed on g = 0)")
         return _save(fig, path)
 
 
@@ -818,7 +919,8 @@ def _section_params(doc, meta, data, store_file, run_dir):
         ("methods", ", ".join(f"`{md.name}`" for md in data)),
         ("episodes per method", f"{meta.get('episodes', '—')} requested; stored: "
          + ", ".join(f"{md.name} {len(md.rows)}" for md in data)),
-        ("p (chance level)", f"{p} (target violation probability 1 − p = {1.0 - float(p):.4g} per step and constraint)"
+        ("p (chance level)", f"{p} (target violation probability 1 − p = {1.0 - float(p):.4g} per step and "
+                             "constraint)"
          if p is not None else "—"),
         ("horizon N", meta.get("horizon", "—")),
         ("dt [s]", meta.get("dt", "—")),
@@ -839,7 +941,7 @@ def _section_params(doc, meta, data, store_file, run_dir):
         doc.pre(text)
 
 
-def _section_verdicts(doc, meta, data):
+def _section_verdicts(doc, meta, data, scenario):
     doc.h(2, SECTIONS[1])
     p = float(meta["p"])
     target = 1.0 - p
@@ -864,9 +966,31 @@ def _section_verdicts(doc, meta, data):
                                                       f"{_f(sv['max_rate'])}")
         rows.append((f"`{md.name}`", E, s["failed_episodes"], fmt_rate(k, E, ev["rate"], ev["lower95"], ev["upper95"]),
                      _f(s["time_average_violation"]), worst, _f(sv["max_rate_upper95"]),
-                     (f"{_f(vd['worst_upper'])} (over {vd['pairs']} pairs)" if vd["worst_upper"] is not None else "—"),
+                     (f"{_f(vd['worst_upper'])} (over {vd['pairs']} pairs)" if vd["worst_upper"] is not None
+                      else "—"),
                      _f(s["collision_rate"]), _f(s["control_violation_rate"]), f"**{verdict_text(s)}**"))
     doc.table(head, rows)
+    notes = []
+    for md in data:
+        ok = md.ok
+        col = (md.a["collision"] & md.a["valid"])[ok].any(axis=1)
+        viol = md.a["state_viol"][ok].any(axis=(1, 2))
+        n = int(np.sum(col & ~viol))
+        if n:
+            notes.append(f"`{md.name}`: {n} of {int(col.sum())} colliding episodes never violated a state "
+                         "constraint")
+    if notes:
+        sc = scenario
+        geo = ""
+        if sc is not None and sc.obstacles:
+            half = 0.5 * float(np.hypot(sc.vehicle_length, sc.vehicle_width))
+            etas = sorted({float(o.margin) for o in sc.obstacles})
+            geo = (f" The state constraints keep the vehicle's reference point a margin η = "
+                   f"{', '.join(f'{e:g}' for e in etas)} m from each polygon, while the collision check uses the "
+                   f"{sc.vehicle_length:g} m × {sc.vehicle_width:g} m footprint (half-diagonal {half:.2f} m): "
+                   "a margin below the footprint's extent lets the footprint touch an obstacle while every "
+                   "constraint holds.")
+        doc.p("**Collisions without a violation** — " + "; ".join(notes) + "." + geo)
     doc.p("Time-average violation rate: fraction of all recorded (episode, step) samples with any state constraint "
           "violated. Control-violation rate: the same for the four bounds on the applied (noisy) input, which "
           "the planner constrains only in probability.")
@@ -897,6 +1021,31 @@ def _section_fan(doc, data, scenario, rel):
     if scenario is None:
         note += " The stored scenario text could not be loaded: obstacles and reference are not drawn."
     doc.p(note)
+    if scenario is None:
+        return
+    ref = scenario.reference
+    s0 = ref.project(np.asarray(scenario.initial_mean[:2], float))
+    s_obs = max((ref.project(np.asarray(v, float)) for o in scenario.obstacles for v in o.vertices), default=None)
+    rows = []
+    for md in data:
+        prog, speed = [], []
+        for e in np.nonzero(md.ok)[0]:
+            ks = np.nonzero(md.a["valid"][e])[0]
+            if ks.size:
+                last = md.a["true_state"][e, ks[-1]]
+                prog.append(ref.project(last[:2]) - s0)
+                speed.append(last[2])
+        if not prog:
+            rows.append((f"`{md.name}`", 0, "—", "—", "—", "—"))
+            continue
+        prog, speed = np.array(prog), np.array(speed)
+        passed = f"{np.mean(prog > s_obs - s0):.3f}" if s_obs is not None else "—"
+        rows.append((f"`{md.name}`", prog.size, f"{np.percentile(prog, 5):.1f} / {np.median(prog):.1f} / "
+                     f"{prog.max():.1f}", passed, f"{np.median(speed):.2f}", f"{np.mean(speed < 0.1):.3f}"))
+    doc.p("Progress: distance travelled along the reference by the end of the episode — a method that stops "
+          "before the obstacles satisfies its constraints trivially.")
+    doc.table(("method", "episodes", "progress p5 / median / max [m]", "fraction past the last static obstacle",
+               "median final speed [m/s]", "fraction stopped (final speed < 0.1 m/s)"), rows)
 
 
 def _section_nees(doc, data, rel):
@@ -929,10 +1078,30 @@ def _section_solve(doc, meta, data, rel):
         sm = md.s["solve_ms"]
         n = int(_solve_values(md).size)
         ref = f"{paper[0]:.2f} ± {paper[1]:.2f}" if (paper is not None and md.name == "cilqg") else "—"
+        cold = _cold_solves(md)
+        cold_txt = (f"{np.median(cold):.3f} ({cold.mean():.3f} ± {cold.std(ddof=1) if cold.size > 1 else 0.0:.3f})"
+                    if cold.size else "—")
         rows.append((f"`{md.name}`", n, _f(sm["p50"], 3), _f(sm["p95"], 3), _f(sm["p99"], 3), _f(sm["max"], 3),
-                     _f(sm["mean"], 3), ref))
+                     _f(sm["mean"], 3), cold_txt, ref))
     doc.table(("method", "replans", "p50 [ms]", "p95 [ms]", "p99 [ms]", "max [ms]", "mean [ms]",
+               "first replan of each episode (cold start): median (mean ± std) [ms]",
                "paper Table I mean ± std [ms]"), rows)
+    outliers = []
+    for md in data:
+        sm = md.s["solve_ms"]
+        if sm["max"] is None or sm["p99"] is None or sm["max"] <= 50.0 * max(sm["p99"], 1e-9):
+            continue
+        sel = md.ok[:, None] & md.a["valid"] & np.isfinite(md.a["solve_ms"])
+        x = np.where(sel, md.a["solve_ms"], -np.inf)
+        e, k = np.unravel_index(int(np.argmax(x)), x.shape)
+        first = k == int(np.nonzero(md.a["valid"][e])[0][0])
+        outliers.append(f"`{md.name}` episode {int(md.a['index'][e])} step {k}: {sm['max']:.0f} ms, "
+                        f"{sm['max'] / sm['p99']:.0f}× its p99"
+                        + (" (the episode's first, cold replan)" if first else ""))
+    if outliers:
+        doc.p("**Outliers** — " + "; ".join(outliers) + ". A first replan this slow is most likely kernel loading "
+              "or compilation in a fresh worker process (a solve time, not a planner property); the mean and max "
+              "above include it, the percentiles hardly.")
     if paper is not None:
         doc.p(f"The paper's Table I value for `{meta.get('scenario_name')}` is CILQG in C++ on a 3.1 GHz i9-9900 "
               "(another machine), for cold solves from the initial belief; the campaign's replans are Python/numba, "
@@ -972,7 +1141,8 @@ def _section_iterations(doc, data, rel):
     doc.table(["method"] + [f"`{v}`" for v in names], statuses)
 
 
-def _section_calibration(doc, data, cals, rel):
+def _section_calibration(doc, data, cals, p, rel):
+    from scipy.stats import chi2
     doc.h(2, SECTIONS[7])
     doc.img(rel("calibration"), "Normalized squared one-step prediction residual and its distribution")
     doc.p("At each step k the plan made at step k − 1 predicts the position as N(pred_mean_k, P_k) (its mean "
@@ -990,13 +1160,14 @@ def _section_calibration(doc, data, cals, rel):
         al, ac = c["along"], c["across"]
         band = nees_band(2, c["n"])
         rows.append((f"`{md.name}`", c["n"], f"{c['mean']:.3f}", _band(band, 3),
-                     f"{np.mean(c['d2'] > 5.991):.3f}",
+                     f"{np.mean(c['d2'] > chi2.ppf(p, 2)):.4f}",
                      f"{al['ratio']:.2f}" if al["ratio"] is not None else "—",
                      f"{ac['ratio']:.2f}" if ac["ratio"] is not None else "—",
                      f"{al['bias']:+.3f} / {ac['bias']:+.3f}",
                      f"{al['rms_emp']:.3f} / {al['rms_pred']:.3f} ; {ac['rms_emp']:.3f} / {ac['rms_pred']:.3f}"))
-    doc.table(("method", "predictions", "mean rᵀP⁻¹r", "95% band (χ², 2 dof)", "fraction beyond the 95% ellipse "
-               "(expected 0.05)", "variance ratio along", "variance ratio across", "bias along / across [m]",
+    doc.table(("method", "predictions", "mean rᵀP⁻¹r", "95% band (χ², 2 dof)", f"fraction outside the p = {p:g} "
+               f"ellipse (calibrated: {1.0 - p:.3g})", "variance ratio along", "variance ratio across",
+               "bias along / across [m]",
                "RMS residual / predicted std [m]: along ; across"), rows)
     doc.p("The per-step band in the plot uses the smallest number of predictions per step over the methods drawn. "
           "The band of the overall mean treats all predictions as independent, which they are not within an "
@@ -1089,7 +1260,7 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     plot_nees(data, dt, files["nees"])
     plot_solve(data, PAPER_TABLE_I.get(meta.get("scenario_name")), files["solve"])
     plot_iterations(data, files["iterations"])
-    plot_calibration(data, cals, dt, files["calibration"])
+    plot_calibration(data, cals, dt, p, files["calibration"])
     plot_worst(data, worst, dt, files["worst"])
     shots = _screenshots(run_dir, data, worst, out_dir, screenshots, screenshot_timeout)
 
@@ -1102,13 +1273,13 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     doc.p(f"Generated {now} by `cilqg report` from the campaign store `{store_file}` alone (no re-simulation). "
           "Verdicts: " + "; ".join(f"`{md.name}` **{verdict_text(md.s)}**" for md in data) + ".")
     _section_params(doc, meta, data, store_file, run_dir)
-    _section_verdicts(doc, meta, data)
+    _section_verdicts(doc, meta, data, scenario)
     _section_violation(doc, meta, data, rel)
     _section_fan(doc, data, scenario, rel)
     _section_nees(doc, data, rel)
     _section_solve(doc, meta, data, rel)
     _section_iterations(doc, data, rel)
-    _section_calibration(doc, data, cals, rel)
+    _section_calibration(doc, data, cals, p, rel)
     _section_worst(doc, run_dir, meta, data, worst, shots, rel)
     return doc
 

@@ -1,0 +1,216 @@
+"""`cilqg report`: built from the campaign store alone, numbers equal to `stats.summarize`, atomic."""
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from montecarlo import cli, report
+from montecarlo.records import EPISODE_ERROR, EpisodeResult
+from montecarlo.stats import summarize
+from montecarlo.store import SUMMARIZE_KEYS, Store
+
+SCENARIO = """
+name = "report-test"
+p = 0.9
+horizon = 20
+dt = 0.2
+[vehicle]
+wheelbase = 2.5
+length = 4.0
+width = 1.8
+[noise]
+actuator_std = [0.3, 0.02]
+measurement_std = [0.1, 0.1, 0.05, 0.02]
+[initial]
+mean = [18.0, 0.0, 6.0, 0.0]
+std = [0.1, 0.1, 0.1, 0.01]
+[reference]
+speed = 6.0
+points = [[0.0, 0.0], [200.0, 0.0]]
+[bounds]
+accel = [-4.0, 2.0]
+curvature = [-0.2, 0.2]
+[[obstacles]]
+vertices = [[25.0, 2.2], [31.0, 2.2], [31.0, 6.0], [25.0, 6.0]]
+margin = 1.0
+[[obstacles]]
+vertices = [[25.0, -6.0], [31.0, -6.0], [31.0, -0.8], [25.0, -0.8]]
+margin = 1.0
+[episode]
+steps = 8
+"""
+METHODS = ("cilqg", "cilqr")
+EPISODES = 6
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_VALIDATE_JSON = {}
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    from montecarlo.campaign import run_campaign
+    root = tmp_path_factory.mktemp("report")
+    toml = root / "report-test.toml"
+    toml.write_text(SCENARIO)
+    run = root / "run"
+    res = run_campaign(str(toml), methods=",".join(METHODS), episodes=EPISODES, jobs=1, seed=5, out=str(run),
+                       progress=False, argv=["cilqg", "validate", str(toml), "--episodes", str(EPISODES)])
+    _VALIDATE_JSON[run] = res   # what `cilqg validate --json` printed
+    return run
+
+
+@pytest.fixture(scope="module")
+def md_report(campaign):
+    path = report.write_report(campaign, fmt="md", screenshots=False)
+    return path, path.read_text(encoding="utf-8")
+
+
+def _summaries(run):
+    with Store(run) as st:
+        meta = st.run_meta()
+        out = {}
+        for m in st.methods():
+            a = st.arrays(m)
+            out[m] = (summarize(**{k: a[k] for k in SUMMARIZE_KEYS}, p=meta["p"], state_names=meta["state_names"]),
+                      st.episode_rows(m))
+    return meta, out
+
+
+def _table_rows(text, first_header):
+    """Rows (lists of cells) of the markdown table whose first header cell is ``first_header``."""
+    lines = text.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(f"| {first_header} |"))
+    rows = []
+    for ln in lines[start + 2:]:
+        if not ln.startswith("|"):
+            break
+        rows.append([c.strip() for c in ln.strip().strip("|").split(" | ")])
+    return lines[start], rows
+
+
+def _images(text, fmt="md"):
+    pat = r"!\[[^\]]*\]\(([^)]+)\)" if fmt == "md" else r'<img src="([^"]+)"'
+    return re.findall(pat, text)
+
+
+def test_every_section_and_the_store_numbers(campaign, md_report):
+    path, text = md_report
+    assert path == campaign / "report.md"
+    for heading in report.SECTIONS:
+        assert f"\n## {heading}\n" in text, heading
+    meta, sums = _summaries(campaign)
+    assert set(sums) == set(METHODS)
+    for m, (s, _) in sums.items():   # the same numbers as `cilqg validate --json`
+        v = _VALIDATE_JSON[campaign]["methods"][m]
+        assert (v["episode_violation"], v["verdict"], v["step_violation"]) == \
+            (s["episode_violation"], s["verdict"], s["step_violation"])
+    header, rows = _table_rows(text, "method")
+    assert "verdict" in header
+    by_method = {r[0].strip("`"): r for r in rows}
+    for m, (s, erows) in sums.items():
+        cells = by_method[m]
+        assert int(cells[1]) == s["episodes"] == len(erows) - s["failed_episodes"] == EPISODES
+        assert int(cells[2]) == s["failed_episodes"] == sum(r["status"] != "ok" for r in erows)
+        ev = s["episode_violation"]
+        k = sum(bool(r["any_violation"]) for r in erows if r["status"] == "ok")
+        assert cells[3] == report.fmt_rate(k, s["episodes"], ev["rate"], ev["lower95"], ev["upper95"])
+        assert cells[3].startswith(f"{k}/{EPISODES} = {ev['rate']:.4f}")
+        assert cells[4] == f"{s['time_average_violation']:.4f}"
+        assert cells[6] == f"{s['step_violation']['max_rate_upper95']:.4f}"
+        assert cells[7].startswith(f"{s['verdict_detail']['worst_upper']:.4f}")
+        assert cells[8] == f"{s['collision_rate']:.4f}"
+        assert cells[9] == f"{s['control_violation_rate']:.4f}"
+        assert cells[10] == f"**{report.verdict_text(s)}**"
+        assert s["verdict"] in cells[10]
+    # run parameters: reproducible from the report
+    for key in ("scenario_name", "scenario_sha256", "seed", "package_version", "created"):
+        assert str(meta[key]) in text, key
+    assert "--episodes 6" in text
+    assert "matches the stored scenario text" in text
+    # solve-time table: the same percentiles as the summary
+    _, srows = _table_rows(text, "method | replans | p50 [ms]")
+    for r in srows:
+        s = sums[r[0].strip("`")][0]
+        assert r[2] == f"{s['solve_ms']['p50']:.3f}" and r[5] == f"{s['solve_ms']['max']:.3f}"
+
+
+def test_plots_referenced_exist_and_are_pngs(campaign, md_report):
+    _, text = md_report
+    imgs = _images(text)
+    expected = {f"{report.REPORT_DIRNAME}/{name}" for name in report.PLOT_FILES.values()}
+    assert expected <= set(imgs)
+    for rel in imgs:
+        f = campaign / rel
+        assert f.is_file(), rel
+        assert f.stat().st_size > 5000, rel
+        assert f.read_bytes()[:8] == PNG_MAGIC, rel
+    # nothing temporary left behind
+    assert not [p.name for p in campaign.iterdir() if p.name.startswith(".")]
+
+
+def test_html_via_the_cli(campaign, capsys):
+    rc = cli.main(["report", str(campaign), "--format", "html", "--no-screenshots"])
+    assert rc == 0
+    html = (campaign / "report.html").read_text(encoding="utf-8")
+    assert capsys.readouterr().out.strip().endswith("report.html")
+    assert html.startswith("<!DOCTYPE html>") and html.rstrip().endswith("</html>")
+    for heading in report.SECTIONS:
+        assert f"<h2>{heading}</h2>" in html, heading
+    imgs = _images(html, "html")
+    assert len(imgs) >= len(report.PLOT_FILES)
+    for rel in imgs:
+        assert not rel.startswith(("/", "http")), rel        # relative, nothing fetched from elsewhere
+        assert (campaign / rel).stat().st_size > 5000
+    assert "<link" not in html and "<script" not in html
+    assert (campaign / "report.md").is_file()                 # the markdown report is still there
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty", "file"])
+def test_bad_dir_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, kind):
+    target = tmp_path / "target"
+    if kind == "empty":
+        target.mkdir()
+    elif kind == "file":
+        target.write_text("not a run directory")
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    rc = cli.main(["report", str(target)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("cilqg: error: ") and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def test_failed_episodes_are_counted_and_reported(campaign, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(campaign, run, ignore=shutil.ignore_patterns("report", "report.*"))
+    with Store(run) as st:
+        st.write_episode(EpisodeResult(method="cilqr", index=EPISODES, status=EPISODE_ERROR, error="Traceback\nboom"))
+    path = report.write_report(run, screenshots=False)
+    _, rows = _table_rows(path.read_text(encoding="utf-8"), "method")
+    cells = {r[0].strip("`"): r for r in rows}
+    assert (cells["cilqr"][1], cells["cilqr"][2]) == (str(EPISODES), "1")
+    assert (cells["cilqg"][1], cells["cilqg"][2]) == (str(EPISODES), "0")
+
+
+def test_calibration_of_a_calibrated_prediction():
+    rng = np.random.default_rng(0)
+    E, K = 3000, 3
+    P = np.array([[0.04, 0.01], [0.01, 0.09]])
+    L = np.linalg.cholesky(P)
+    pred = rng.normal(size=(E, K, 2))
+    true = np.zeros((E, K, 4))
+    true[..., :2] = pred + rng.normal(size=(E, K, 2)) @ L.T
+    true[..., 3] = rng.uniform(-np.pi, np.pi, size=(E, K))
+    valid = np.ones((E, K), bool)
+    valid[:, 0] = False
+    a = {"episodes_ok": np.ones(E, bool), "valid": valid, "true_state": true, "pred_mean": pred,
+         "pred_cov": np.broadcast_to(P, (E, K, 2, 2)).copy()}
+    c = report.calibration(a)
+    assert c["n"] == E * (K - 1)
+    assert 1.9 < c["mean"] < 2.1
+    assert abs(c["along"]["ratio"] - 1) < 0.1 and abs(c["across"]["ratio"] - 1) < 0.1
+    assert list(c["per_step_n"]) == [0, E, E]
+    # no covariance (a deterministic planner): nothing to calibrate
+    a["pred_cov"] = np.zeros((E, K, 2, 2))
+    assert report.calibration(a)["n"] == 0
