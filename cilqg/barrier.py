@@ -13,8 +13,10 @@ quadratic that matches value, slope and curvature at ``s = delta``::
     B(s) = ( 1/2 ((s - 2 delta)/delta)^2 - 1/2 - log(delta) ) / t    s <= delta
 
 so the cost stays finite and smooth, and the iLQR steps push an infeasible plan back inside.  The
-line search (ERRATA item 15) keeps a strictly feasible plan strictly feasible, so on feasible
-plans the relaxed barrier equals the log barrier wherever the solution has slack above ``delta``.
+relaxation is only for that phase: an inner loop that starts from a strictly feasible plan uses
+the exact log barrier (``delta = 0``), and its line search (ERRATA item 15) keeps the plan strictly
+feasible.  (A relaxed barrier on feasible plans would cap the barrier's push-back at ``2/(t delta)``,
+and a converged plan would stall on the boundary instead of being a stationary point.)
 
 GBSP instead uses the soft penalty ``w max(0, c)^2``.
 """
@@ -25,7 +27,7 @@ BARRIER = 0  # relaxed log barrier, weight 1/t
 SOFT = 1     # quadratic hinge, weight w
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def constraint_cost(c, mode, t, delta, weight):
     """``(value, d value/dc, d^2 value/dc^2)`` of the cost of one constraint value ``c``."""
     if mode == SOFT:
@@ -33,6 +35,8 @@ def constraint_cost(c, mode, t, delta, weight):
             return 0.0, 0.0, 0.0
         return weight * c * c, 2.0 * weight * c, 2.0 * weight
     s = -c
+    if delta <= 0.0 and s <= 0.0:
+        return np.inf, np.inf, np.inf  # exact log barrier outside its domain
     if s > delta:
         return -np.log(s) / t, 1.0 / (t * s), 1.0 / (t * s * s)
     r = (s - 2.0 * delta) / delta

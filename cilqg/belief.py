@@ -9,14 +9,14 @@ import numpy as np
 from numba import njit
 
 from .linalg import sandwich, sandwich_noise, spd_inverse, symmetrize
-from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed, speed_jacobians
+from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed
 
 COV_NONE = 0    # CILQR: deterministic, Sigma = 0
 COV_CLOSED = 1  # CILQG, GBSP: prior and measurement update
 COV_OPEN = 2    # Open CILQG: prior only (ERRATA item 4)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
     """`eq:KF_prior`: ``Sigma^p = A Sigma^m A^T + W Sigma_w W^T``."""
     sandwich(A, Sigma_m, out, tmp4)
@@ -71,7 +71,7 @@ def kalman_update(Sigma_p, H, R, out, K, scratch):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
     """`kalman_update` for ``H = I``, the measurement model of `model.measurement_jacobians`.
 
@@ -102,7 +102,7 @@ def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
     """``out = (I - K H) dSigma^p (I - K H)^T + K dR K^T`` with ``dR = 2 v Sigma_v`` (tangent of
     eq:KF_measurement; the Joseph form is stationary in ``K`` at the optimal gain)."""
@@ -113,7 +113,25 @@ def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
             out[i, j] += two_v * t2[i, j]
 
 
-@njit(cache=True)
+_EPS_V = 1e-6  # [m/s] step of the forward difference in the speed
+
+
+@njit(cache=True, inline='always')
+def speed_difference(A1, W1, Ae1, We1, dA, dW):
+    """``dA = (A(v + eps) - A(v)) / eps``, ``dW`` alike, from `model.jacobians_at` at ``v`` and ``v + eps``.
+
+    `model.speed_jacobians` is the analytic derivative; it agrees to the difference's ``O(eps)``
+    truncation error, but the solver's plans are sensitive enough to that ~1e-6 relative change
+    (one built-in scenario and method ends elsewhere) that the difference is kept.
+    """
+    for i in range(NX):
+        for j in range(NX):
+            dA[i, j] = (Ae1[0, i, j] - A1[0, i, j]) / _EPS_V
+        for j in range(NW):
+            dW[i, j] = (We1[0, i, j] - W1[0, i, j]) / _EPS_V
+
+
+@njit(cache=True, inline='always')
 def _store(dst, k, src):
     """``dst[k] = src`` for a ``(4, 4)`` block (no row view)."""
     for i in range(NX):
@@ -121,7 +139,7 @@ def _store(dst, k, src):
             dst[k, i, j] = src[i, j]
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _copy(dst, src):
     for i in range(NX):
         for j in range(NX):
@@ -142,8 +160,8 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
 
     ``dSigma_dv[k]`` is the tangent of ``Sigma_k`` along a uniform change of the nominal speed
     (every ``v_j``, ``j <= k``, moved together): ERRATA item 3's dependence of the belief on the
-    nominal, to first order.  Propagated alongside, with the analytic ``A' = dA/dv``, ``W' = dW/dv``
-    of `model.speed_jacobians`::
+    nominal, to first order.  Propagated alongside, with ``A' = dA/dv``, ``W' = dW/dv`` by a forward
+    difference in ``v`` (`speed_difference`)::
 
         dSigma^p = A dSigma^m A^T + A' Sigma^m A^T + A Sigma^m A'^T + W' Sigma_w W^T + W Sigma_w W'^T
         dSigma^m = (I - K H) dSigma^p (I - K H)^T + K dR K^T,   dR = 2 v Sigma_v
@@ -157,8 +175,9 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     Sigma[:] = 0.0
     if mode == COV_NONE:
         return ok
-    # all scratch blocks in three allocations; the step loop below makes no views
+    # scratch allocated once per call; the step loop below makes no views of the trajectories
     A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
+    Ae1, Be1, We1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
     A, W = A1[0], W1[0]
     blk = np.empty((14, NX, NX))
     dA, R, Sm, dSm, Sp, dSp, K, IKH = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
@@ -173,7 +192,8 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     for k in range(N):
         v, th, a, delta = X[k, 2], X[k, 3], U[k, 0], U[k, 1]
         jacobians_at(v, th, a, delta, dt, wheelbase, A1, B1, W1, 0)
-        speed_jacobians(v, th, a, delta, dt, wheelbase, dA, dW)
+        jacobians_at(v + _EPS_V, th, a, delta, dt, wheelbase, Ae1, Be1, We1, 0)
+        speed_difference(A1, W1, Ae1, We1, dA, dW)
         kalman_prior(Sm, A, W, sigma_w, Sp, t1, t3, t2)
         tangent_prior(Sm, dSm, A, dA, W, dW, sigma_w, dSp, t1, t3)
         updated = False
@@ -191,7 +211,7 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     return ok
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def tangent_prior(S, dS, A, dA, W, dW, sigma_w, out, t1, t3):
     """``out = A dS A^T + dA S A^T + A S dA^T + dW Sigma_w W^T + W Sigma_w dW^T`` (tangent of eq:KF_prior)."""
     sandwich(A, dS, out, t1)

@@ -15,8 +15,7 @@ Algorithm 3 linearizes each at the nominal state, ``G = dg/dx``, ``m = g(x_bar) 
 import numpy as np
 from numba import njit
 
-from .geometry import polygon_signed_distance
-from .linalg import quad_form
+from .geometry import polygon_distance
 from .model import NX
 
 
@@ -25,31 +24,33 @@ def n_state_constraints(poly_nv, mov_margin):
     return poly_nv.shape[0] + mov_margin.shape[0] + 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def state_constraints(x, k, poly_verts, poly_nv, poly_margin, mov_mean, mov_cov, mov_margin,
                       g, dg, extra_cov, tighten):
     """Values ``g[i]``, gradients ``dg[i] = dg_i/dx`` at ``x``; ``extra_cov[i]`` the 2x2 obstacle
     position covariance added to the ego's; ``tighten[i]`` whether it is a chance constraint."""
-    grad = np.empty(2)
+    px, py, v = x[0], x[1], x[2]  # read once: the stores below could alias x and force reloads
     i = 0
     for p in range(poly_nv.shape[0]):
-        phi = polygon_signed_distance(x[0], x[1], poly_verts[p], poly_nv[p], grad)
+        phi, gpx, gpy = polygon_distance(px, py, poly_verts[p], poly_nv[p])
         g[i] = poly_margin[p] - phi
-        dg[i, 0], dg[i, 1], dg[i, 2], dg[i, 3] = -grad[0], -grad[1], 0.0, 0.0
-        extra_cov[i] = 0.0
+        dg[i, 0], dg[i, 1], dg[i, 2], dg[i, 3] = -gpx, -gpy, 0.0, 0.0
+        extra_cov[i, 0, 0], extra_cov[i, 0, 1], extra_cov[i, 1, 0], extra_cov[i, 1, 1] = 0.0, 0.0, 0.0, 0.0
         tighten[i] = True
         i += 1
     for j in range(mov_margin.shape[0]):
-        dx, dy = x[0] - mov_mean[j, k, 0], x[1] - mov_mean[j, k, 1]
+        dx, dy = px - mov_mean[j, k, 0], py - mov_mean[j, k, 1]
         dist = max(np.sqrt(dx * dx + dy * dy), 1e-9)
         g[i] = mov_margin[j] - dist
         dg[i, 0], dg[i, 1], dg[i, 2], dg[i, 3] = -dx / dist, -dy / dist, 0.0, 0.0
-        extra_cov[i] = mov_cov[j, k]
+        for a in range(2):
+            for b in range(2):
+                extra_cov[i, a, b] = mov_cov[j, k, a, b]
         tighten[i] = True
         i += 1
-    g[i] = -x[2]
+    g[i] = -v
     dg[i, 0], dg[i, 1], dg[i, 2], dg[i, 3] = 0.0, 0.0, -1.0, 0.0
-    extra_cov[i] = 0.0
+    extra_cov[i, 0, 0], extra_cov[i, 0, 1], extra_cov[i, 1, 0], extra_cov[i, 1, 1] = 0.0, 0.0, 0.0, 0.0
     tighten[i] = False
 
 
@@ -66,7 +67,21 @@ def tightening(G, Sigma, extra_cov, z):
     return z * np.sqrt(max(s, 0.0))
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
+def _row_forms(G, i, Sigma, dSigma, E):
+    """``G_i (Sigma + Sigma_obs) G_i^T`` (summed as in `tightening`) and ``G_i dSigma G_i^T`` for row ``i``."""
+    s, ds = 0.0, 0.0
+    for a in range(NX):
+        for b in range(NX):
+            s += G[i, a] * Sigma[a, b] * G[i, b]
+            ds += G[i, a] * dSigma[a, b] * G[i, b]
+    for a in range(2):
+        for b in range(2):
+            s += G[i, a] * E[i, a, b] * G[i, b]
+    return s, ds
+
+
+@njit(cache=True, inline='always')
 def chance_constraint(xbar, k, Sigma, dSigma_dv, z, poly_verts, poly_nv, poly_margin, mov_mean, mov_cov,
                       mov_margin, G, m, gamma, dgamma_dv, extra, tighten, g):
     """Algorithm 3 (Chance-Constraint) at step ``k``: ``G``, ``m``, ``gamma`` of every state constraint.
@@ -79,17 +94,21 @@ def chance_constraint(xbar, k, Sigma, dSigma_dv, z, poly_verts, poly_nv, poly_ma
     ``g`` receives the constraint values.
     """
     nc = G.shape[0]
+    x = (xbar[0], xbar[1], xbar[2], xbar[3])
     state_constraints(xbar, k, poly_verts, poly_nv, poly_margin, mov_mean, mov_cov, mov_margin,
                       g, G, extra, tighten)
     for i in range(nc):
         gx = 0.0
         for a in range(NX):
-            gx += G[i, a] * xbar[a]
+            gx += G[i, a] * x[a]
         m[i] = g[i] - gx
-        gamma[i] = tightening(G[i], Sigma, extra[i], z) if tighten[i] else 0.0
+        gamma[i] = 0.0
         dgamma_dv[i] = 0.0
-        if tighten[i] and gamma[i] > 0.0:
-            dgamma_dv[i] = 0.5 * z * z * quad_form(G[i], dSigma_dv) / gamma[i]
+        if tighten[i]:
+            s, ds = _row_forms(G, i, Sigma, dSigma_dv, extra)
+            gamma[i] = z * np.sqrt(max(s, 0.0))
+            if gamma[i] > 0.0:
+                dgamma_dv[i] = 0.5 * z * z * ds / gamma[i]
 
 
 @njit(cache=True)

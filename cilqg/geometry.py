@@ -11,10 +11,15 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
-def polygon_signed_distance(px, py, verts, nv, grad):
-    """Signed distance from ``(px, py)`` to the convex CCW polygon ``verts[:nv]``; ``grad`` gets its gradient."""
-    best = np.inf
+@njit(cache=True, inline='always')
+def polygon_distance(px, py, verts, nv):
+    """``(phi, dphi/dpx, dphi/dpy)``: signed distance from ``(px, py)`` to the convex CCW polygon
+    ``verts[:nv]`` and its gradient.
+
+    A distance is only taken (``sqrt``) for an edge whose squared distance beats the best so far:
+    ``sqrt`` is monotonic, so the others could not have won the comparison ``dist < best``.
+    """
+    best, best2 = np.inf, np.inf
     inside = True
     max_sep = -np.inf
     nx_in, ny_in = 0.0, 0.0
@@ -36,18 +41,26 @@ def polygon_signed_distance(px, py, verts, nv, grad):
         t = min(1.0, max(0.0, t))
         cx, cy = ax + t * ex, ay + t * ey
         dx, dy = px - cx, py - cy
-        dist = np.sqrt(dx * dx + dy * dy)
+        d2 = dx * dx + dy * dy
+        if d2 >= best2:
+            continue
+        dist = np.sqrt(d2)
         if dist < best:
-            best = dist
+            best, best2 = dist, d2
             if dist > 1e-12:
                 gx, gy = dx / dist, dy / dist
             else:
                 gx, gy = nx, ny
     if inside:
-        grad[0], grad[1] = nx_in, ny_in
-        return max_sep
-    grad[0], grad[1] = gx, gy
-    return best
+        return max_sep, nx_in, ny_in
+    return best, gx, gy
+
+
+@njit(cache=True)
+def polygon_signed_distance(px, py, verts, nv, grad):
+    """Signed distance from ``(px, py)`` to the convex CCW polygon ``verts[:nv]``; ``grad`` gets its gradient."""
+    phi, grad[0], grad[1] = polygon_distance(px, py, verts, nv)
+    return phi
 
 
 def signed_distance(point, polygon):

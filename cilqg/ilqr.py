@@ -7,13 +7,16 @@ constraints ``C[k] = Gx[k] x_k + mx[k] + gx[k]`` at ``k = 1..N`` (step 0 is the 
 control bounds ``u_lo <= u_k <= u_hi`` at ``k = 0..N-1``.  The constraint data stay fixed during
 an inner loop; the outer loop of Algorithm 1 refreshes them.
 
-All kernels use explicit loops over 4x4 / 2x2 blocks.
+All kernels use explicit loops over 4x4 / 2x2 blocks and index the trajectory arrays (``X[k, a]``)
+rather than taking row views inside the step loops (see `model`).  The per-step cost terms add
+into the running total one by one, in the same order wherever a cost is computed, so that the
+fused rollout-and-cost of the line search gives exactly the cost `evaluate` gives.
 """
 import numpy as np
 from numba import njit
 
 from .barrier import constraint_cost
-from .model import NU, NX, dynamics, dynamics_jacobians
+from .model import NU, NX, advance, jacobians_at
 
 
 @njit(cache=True)
@@ -24,36 +27,54 @@ def control_constraint_values(u, u_lo, u_hi, out):
         out[2 * i + 1] = u_lo[i] - u[i]
 
 
+@njit(cache=True, inline='always')
+def tracking_cost(J, X, k, ref, Qk):
+    """``J + (x_k - r_k)^T Q_k (x_k - r_k)``."""
+    for a in range(NX):
+        ea = X[k, a] - ref[k, a]
+        for b in range(NX):
+            J += ea * Qk[k, a, b] * (X[k, b] - ref[k, b])
+    return J
+
+
+@njit(cache=True, inline='always')
+def state_constraint_cost(J, cmax, X, k, Gx, mx, gx, mode, t, delta, weight):
+    """``J`` plus the cost of each ``c_i = Gx[k, i] x_k + mx[k, i] + gx[k, i]``; ``max(cmax, c_i)``."""
+    for i in range(mx.shape[1]):
+        c = mx[k, i] + gx[k, i]
+        for a in range(NX):
+            c += Gx[k, i, a] * X[k, a]
+        J += constraint_cost(c, mode, t, delta, weight)[0]
+        cmax = max(cmax, c)
+    return J, cmax
+
+
+@njit(cache=True, inline='always')
+def control_cost(J, cmax, U, k, Rm, u_lo, u_hi, mode, t, delta, weight):
+    """``J + u_k^T R u_k`` plus the cost of the bounds of `control_constraint_values`; their max."""
+    for a in range(NU):
+        for b in range(NU):
+            J += U[k, a] * Rm[a, b] * U[k, b]
+    for i in range(NU):
+        hi, lo = U[k, i] - u_hi[i], u_lo[i] - U[k, i]
+        J += constraint_cost(hi, mode, t, delta, weight)[0]
+        J += constraint_cost(lo, mode, t, delta, weight)[0]
+        cmax = max(cmax, hi, lo)
+    return J, cmax
+
+
 @njit(cache=True)
 def evaluate(X, U, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta, weight):
     """Total cost of the plan ``(X, U)`` and the largest constraint value ``max c`` over it."""
     N = U.shape[0]
-    nc = mx.shape[1]
     J = 0.0
     cmax = -np.inf
-    e = np.empty(NX)
-    cu = np.empty(2 * NU)
     for k in range(N + 1):
-        for a in range(NX):
-            e[a] = X[k, a] - ref[k, a]
-        for a in range(NX):
-            for b in range(NX):
-                J += e[a] * Qk[k, a, b] * e[b]
+        J = tracking_cost(J, X, k, ref, Qk)
         if k >= 1:
-            for i in range(nc):
-                c = mx[k, i] + gx[k, i]
-                for a in range(NX):
-                    c += Gx[k, i, a] * X[k, a]
-                J += constraint_cost(c, mode, t, delta, weight)[0]
-                cmax = max(cmax, c)
+            J, cmax = state_constraint_cost(J, cmax, X, k, Gx, mx, gx, mode, t, delta, weight)
         if k < N:
-            for a in range(NU):
-                for b in range(NU):
-                    J += U[k, a] * Rm[a, b] * U[k, b]
-            control_constraint_values(U[k], u_lo, u_hi, cu)
-            for i in range(2 * NU):
-                J += constraint_cost(cu[i], mode, t, delta, weight)[0]
-                cmax = max(cmax, cu[i])
+            J, cmax = control_cost(J, cmax, U, k, Rm, u_lo, u_hi, mode, t, delta, weight)
     return J, cmax
 
 
@@ -61,16 +82,17 @@ def evaluate(X, U, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta, weight):
 def linearize(X, U, dt, wheelbase, A, B, W):
     """``A_k, B_k`` (and ``W_k``) along the nominal, `eq:linearize` / `eq:coefficient`."""
     for k in range(U.shape[0]):
-        dynamics_jacobians(X[k], U[k], dt, wheelbase, A[k], B[k], W[k])
+        jacobians_at(X[k, 2], X[k, 3], U[k, 0], U[k, 1], dt, wheelbase, A, B, W, k)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def state_cost_derivatives(x, k, ref, Qk, Gx, mx, gx, mode, t, delta, weight, lx, lxx):
     """``l_x``, ``l_xx`` of the stage cost at ``x_k``: tracking plus constraint costs (ERRATA 13)."""
+    xk = (x[0], x[1], x[2], x[3])  # read once: the stores below could alias x and force reloads
     for a in range(NX):
         s = 0.0
         for b in range(NX):
-            s += 2.0 * Qk[k, a, b] * (x[b] - ref[k, b])
+            s += 2.0 * Qk[k, a, b] * (xk[b] - ref[k, b])
             lxx[a, b] = 2.0 * Qk[k, a, b]
         lx[a] = s
     if k == 0:
@@ -78,7 +100,7 @@ def state_cost_derivatives(x, k, ref, Qk, Gx, mx, gx, mode, t, delta, weight, lx
     for i in range(mx.shape[1]):
         c = mx[k, i] + gx[k, i]
         for a in range(NX):
-            c += Gx[k, i, a] * x[a]
+            c += Gx[k, i, a] * xk[a]
         _, d1, d2 = constraint_cost(c, mode, t, delta, weight)
         for a in range(NX):
             ga = Gx[k, i, a]
@@ -106,58 +128,55 @@ def backward_pass(X, U, A, B, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delt
     Qx, Qu = np.empty(NX), np.empty(NU)
     Qxx, Qux, Quu = np.empty((NX, NX)), np.empty((NU, NX)), np.empty((NU, NU))
     VA, VB = np.empty((NX, NX)), np.empty((NX, NU))
-    cu = np.empty(2 * NU)
     state_cost_derivatives(X[N], N, ref, Qk, Gx, mx, gx, mode, t, delta, weight, Vx, Vxx)
     dV1, dV2 = 0.0, 0.0
     for k in range(N - 1, -1, -1):
-        Ak, Bk, u = A[k], B[k], U[k]
         state_cost_derivatives(X[k], k, ref, Qk, Gx, mx, gx, mode, t, delta, weight, lx, lxx)
         # l_u, l_uu: control weight and the control-bound costs (their G is +-e_i)
-        control_constraint_values(u, u_lo, u_hi, cu)
         for a in range(NU):
             s = 0.0
             for b in range(NU):
-                s += 2.0 * Rm[a, b] * u[b]
+                s += 2.0 * Rm[a, b] * U[k, b]
                 Quu[a, b] = 2.0 * Rm[a, b]
-            _, d1h, d2h = constraint_cost(cu[2 * a], mode, t, delta, weight)
-            _, d1l, d2l = constraint_cost(cu[2 * a + 1], mode, t, delta, weight)
+            _, d1h, d2h = constraint_cost(U[k, a] - u_hi[a], mode, t, delta, weight)
+            _, d1l, d2l = constraint_cost(u_lo[a] - U[k, a], mode, t, delta, weight)
             Qu[a] = s + d1h - d1l
             Quu[a, a] += d2h + d2l
         for a in range(NX):
             for b in range(NX):
                 s = 0.0
                 for c in range(NX):
-                    s += Vxx[a, c] * Ak[c, b]
+                    s += Vxx[a, c] * A[k, c, b]
                 VA[a, b] = s
             for b in range(NU):
                 s = 0.0
                 for c in range(NX):
-                    s += Vxx[a, c] * Bk[c, b]
+                    s += Vxx[a, c] * B[k, c, b]
                 VB[a, b] = s
         for a in range(NX):
             s = lx[a]
             for c in range(NX):
-                s += Ak[c, a] * Vx[c]
+                s += A[k, c, a] * Vx[c]
             Qx[a] = s
             for b in range(NX):
                 s = lxx[a, b]
                 for c in range(NX):
-                    s += Ak[c, a] * VA[c, b]
+                    s += A[k, c, a] * VA[c, b]
                 Qxx[a, b] = s
         for a in range(NU):
             s = Qu[a]
             for c in range(NX):
-                s += Bk[c, a] * Vx[c]
+                s += B[k, c, a] * Vx[c]
             Qu[a] = s
             for b in range(NX):
                 s = 0.0
                 for c in range(NX):
-                    s += Bk[c, a] * VA[c, b]
+                    s += B[k, c, a] * VA[c, b]
                 Qux[a, b] = s
             for b in range(NU):
                 s = Quu[a, b]
                 for c in range(NX):
-                    s += Bk[c, a] * VB[c, b]
+                    s += B[k, c, a] * VB[c, b]
                 Quu[a, b] = s
         # (Q_uu + rho I)^-1 for the gains; a non-positive-definite block asks for more rho
         r00, r01, r11 = Quu[0, 0] + rho, 0.5 * (Quu[0, 1] + Quu[1, 0]), Quu[1, 1] + rho
@@ -170,27 +189,26 @@ def backward_pass(X, U, A, B, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delt
         for b in range(NX):
             Kfb[k, 0, b] = -(i00 * Qux[0, b] + i01 * Qux[1, b])
             Kfb[k, 1, b] = -(i01 * Qux[0, b] + i11 * Qux[1, b])
-        kk, KK = kff[k], Kfb[k]
         for a in range(NU):
-            dV1 += kk[a] * Qu[a]
+            dV1 += kff[k, a] * Qu[a]
             for b in range(NU):
-                dV2 += 0.5 * kk[a] * Quu[a, b] * kk[b]
+                dV2 += 0.5 * kff[k, a] * Quu[a, b] * kff[k, b]
         # value function update with the unregularized Q_uu (ERRATA item 14)
         for a in range(NX):
             s = Qx[a]
             for i in range(NU):
                 qk = 0.0
                 for j in range(NU):
-                    qk += Quu[i, j] * kk[j]
-                s += KK[i, a] * (qk + Qu[i]) + Qux[i, a] * kk[i]
+                    qk += Quu[i, j] * kff[k, j]
+                s += Kfb[k, i, a] * (qk + Qu[i]) + Qux[i, a] * kff[k, i]
             Vx[a] = s
             for b in range(NX):
                 s = Qxx[a, b]
                 for i in range(NU):
                     qK = 0.0
                     for j in range(NU):
-                        qK += Quu[i, j] * KK[j, b]
-                    s += KK[i, a] * (qK + Qux[i, b]) + Qux[i, a] * KK[i, b]
+                        qK += Quu[i, j] * Kfb[k, j, b]
+                    s += Kfb[k, i, a] * (qK + Qux[i, b]) + Qux[i, a] * Kfb[k, i, b]
                 Vxx[a, b] = s
         for a in range(NX):
             for b in range(a + 1, NX):
@@ -200,19 +218,51 @@ def backward_pass(X, U, A, B, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delt
     return True, dV1, dV2
 
 
+@njit(cache=True, inline='always')
+def feedback_control(X, U, kff, Kfb, alpha, k, Xn, Un):
+    """``Un[k] = u_bar_k + alpha k_k + K_k (xn_k - x_bar_k)`` (ERRATA item 15)."""
+    for i in range(NU):
+        s = U[k, i] + alpha * kff[k, i]
+        for a in range(NX):
+            s += Kfb[k, i, a] * (Xn[k, a] - X[k, a])
+        Un[k, i] = s
+
+
 @njit(cache=True)
 def forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, Xn, Un):
     """Roll out ``u_k = u_bar_k + alpha k_k + K_k (x_k - x_bar_k)`` (ERRATA item 15)."""
-    w = np.zeros(2)
     for a in range(NX):
         Xn[0, a] = x0[a]
     for k in range(U.shape[0]):
-        for i in range(NU):
-            s = U[k, i] + alpha * kff[k, i]
-            for a in range(NX):
-                s += Kfb[k, i, a] * (Xn[k, a] - X[k, a])
-            Un[k, i] = s
-        dynamics(Xn[k], Un[k], w, dt, wheelbase, Xn[k + 1])
+        feedback_control(X, U, kff, Kfb, alpha, k, Xn, Un)
+        advance(Xn, Un, k, dt, wheelbase)
+
+
+@njit(cache=True, inline='always')
+def forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta, weight,
+                 dt, wheelbase, stop_infeasible, Xn, Un):
+    """`forward_pass` fused with `evaluate` of the new plan: ``(J, cmax)`` of ``(Xn, Un)``.
+
+    Each step's terms are added as soon as ``xn_k`` and ``u_k`` are known, in `evaluate`'s order, so
+    the result is bit for bit `evaluate`'s.  With ``stop_infeasible`` the rollout stops at the first
+    constraint value ``>= 0``: ``cmax`` can only grow, so such a trial fails the line search anyway
+    (the partial ``(J, cmax, Xn, Un)`` are then of no use).
+    """
+    N = U.shape[0]
+    for a in range(NX):
+        Xn[0, a] = x0[a]
+    J, cmax = 0.0, -np.inf
+    for k in range(N):
+        feedback_control(X, U, kff, Kfb, alpha, k, Xn, Un)
+        J = tracking_cost(J, Xn, k, ref, Qk)
+        if k >= 1:
+            J, cmax = state_constraint_cost(J, cmax, Xn, k, Gx, mx, gx, mode, t, delta, weight)
+        J, cmax = control_cost(J, cmax, Un, k, Rm, u_lo, u_hi, mode, t, delta, weight)
+        if stop_infeasible and cmax >= 0.0:
+            return J, cmax
+        advance(Xn, Un, k, dt, wheelbase)
+    J = tracking_cost(J, Xn, N, ref, Qk)
+    return state_constraint_cost(J, cmax, Xn, N, Gx, mx, gx, mode, t, delta, weight)
 
 
 @njit(cache=True)
@@ -228,8 +278,8 @@ def line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, Gx, mx, gx, 
     alpha = 1.0
     keep_feasible = mode == 0 and cmax < 0.0
     for _ in range(max_steps):
-        forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, Xn, Un)
-        Jn, cn = evaluate(Xn, Un, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta, weight)
+        Jn, cn = forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta,
+                              weight, dt, wheelbase, keep_feasible, Xn, Un)
         predicted = -(alpha * dV1 + alpha * alpha * dV2)
         if np.isfinite(Jn) and Jn < J - 1e-4 * max(predicted, 0.0) and (cn < 0.0 or not keep_feasible):
             return True, Jn, cn, alpha

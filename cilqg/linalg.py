@@ -10,7 +10,7 @@ from numba import njit
 from .model import NW, NX
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def sandwich(A, S, out, tmp):
     """``out = A S A^T`` for ``A (4, 4)``, ``S (4, 4)`` (``tmp`` is a 4x4 scratch)."""
     for i in range(NX):
@@ -27,7 +27,7 @@ def sandwich(A, S, out, tmp):
             out[i, j] = s
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def sandwich_noise(W, S, out, tmp):
     """``out = W S W^T`` for ``W (4, 2)``, ``S (2, 2)`` (``tmp`` is a 4x2 scratch)."""
     for i in range(NX):
@@ -44,7 +44,7 @@ def sandwich_noise(W, S, out, tmp):
             out[i, j] = s
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def quad_form(g, S):
     """``g^T S g`` for ``g (4,)``, ``S (4, 4)``."""
     s = 0.0
@@ -54,7 +54,7 @@ def quad_form(g, S):
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def symmetrize(S):
     for i in range(NX):
         for j in range(i + 1, NX):
@@ -63,7 +63,7 @@ def symmetrize(S):
             S[j, i] = a
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def spd_inverse(S, out, L):
     """``out = S^{-1}`` for a symmetric positive definite 4x4 ``S`` by Cholesky (``L`` is scratch).
 

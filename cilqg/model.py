@@ -18,10 +18,14 @@ Measurement (ERRATA item 2): ``y = x + v m`` with ``m ~ N(0, Sigma_v)``, so ``H 
 ``V = v I`` and ``R = v^2 Sigma_v`` (plus a small noise floor, so that ``S`` stays invertible at
 ``v -> 0``).
 
-All kernels are ``numba.njit`` with explicit loops and write into preallocated arrays.  Kernels
-that run once per step of a trajectory take the trajectory arrays and the step index (``X, U, k``)
-or scalars rather than row views ``X[k]``: inside the hot loops every view costs a reference-count
-round trip, which on these tiny blocks is as expensive as the arithmetic.
+All kernels are ``numba.njit`` with explicit loops and write into preallocated arrays.  Two rules
+keep the per-step loops (here and in `belief`, `chance`, `ilqr`) fast on these tiny blocks:
+
+* small per-step kernels are ``inline='always'``: a call with many array arguments costs about as
+  much as their arithmetic.  Being compiled into their callers, they make the numba cache stale
+  when edited (it only tracks a function's own file): clear the caches after editing one;
+* per-step code reads trajectories by index (``X[k, a]``, or kernels taking ``X, U, k``) or
+  through scalars read once, not through row views ``X[k]`` inside the loop.
 """
 import numpy as np
 from numba import njit
@@ -33,7 +37,7 @@ NW = 2  # w_a, w_kappa
 _SERIES = 1e-2  # |phi| below which S, C and their derivatives use their Taylor series
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def arc_factors(phi):
     """``S = sin(phi)/phi``, ``C = (1-cos(phi))/phi`` and their derivatives ``S'``, ``C'``."""
     if abs(phi) < _SERIES:
@@ -51,13 +55,13 @@ def arc_factors(phi):
     return s, c, ds, dc
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def curvature(delta, wheelbase):
     """``kappa(delta) = tan(delta) / L``."""
     return np.tan(delta) / wheelbase
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def arc_step(px, py, v, theta, acc, k, dt):
     """`eq:model` on scalars: the state after one step with acceleration ``acc``, curvature ``k``."""
     d = v * dt + 0.5 * acc * dt * dt
@@ -74,14 +78,14 @@ def dynamics(x, u, w, dt, wheelbase, out):
                                               curvature(u[1], wheelbase) + w[1], dt)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def advance(X, U, k, dt, wheelbase):
     """``X[k+1] = f(X[k], U[k], 0)`` in place along a trajectory."""
     X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = arc_step(
         X[k, 0], X[k, 1], X[k, 2], X[k, 3], U[k, 0], curvature(U[k, 1], wheelbase), dt)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def arc_terms(v, theta, a, delta, dt, wheelbase):
     """Terms shared by the Jacobians at ``w = 0``: ``k, d, phi, cos theta, sin theta`` and
     ``P = cos(theta) S - sin(theta) C``, ``Qy = sin(theta) S + cos(theta) C`` with their
@@ -94,7 +98,7 @@ def arc_terms(v, theta, a, delta, dt, wheelbase):
     return k, d, phi, ct, st, ct * s - st * c, st * s + ct * c, ct * ds - st * dc, st * ds + ct * dc
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j):
     """``A[j] = df/dx``, ``B[j] = df/du``, ``W[j] = df/dw`` at ``(v, theta, a, delta)``, ``w = 0``
     (`eq:coefficient`; they do not depend on ``px, py``)."""
@@ -138,7 +142,7 @@ def dynamics_jacobians(x, u, dt, wheelbase, A, B, W):
     W[:] = W1[0]
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def arc_factors_second(phi):
     """``S''`` and ``C''`` of ``S = sin(phi)/phi``, ``C = (1-cos(phi))/phi`` (series near 0)."""
     if abs(phi) < _SERIES:
@@ -149,7 +153,7 @@ def arc_factors_second(phi):
     return ((2.0 - phi * phi) * sp - 2.0 * phi * cp) / p3, ((phi * phi - 2.0) * cp - 2.0 * phi * sp + 2.0) / p3
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def speed_jacobians(v, theta, a, delta, dt, wheelbase, dA, dW):
     """``dA = dA/dv``, ``dW = dW/dv`` of `eq:coefficient` (Algorithm 2's tangent along the speed).
 
@@ -161,6 +165,7 @@ def speed_jacobians(v, theta, a, delta, dt, wheelbase, dA, dW):
         dW[:, 0] = T^2/2 (dPx_d/dv, dPy_d/dv, 0, 0)
         dW[:, 1] = (d T (2 P_phi + phi P_pp), d T (2 Qy_phi + phi Qy_pp), 0, T)
     and every other entry (the identity, ``A[3, 2] = k T``, ``W[2, 0] = T``) is constant in ``v``.
+    Algorithm 2 keeps its forward difference (`belief.speed_difference`); this is its exact limit.
     """
     k, d, phi, ct, st, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, a, delta, dt, wheelbase)
     dds, ddc = arc_factors_second(phi)
@@ -206,7 +211,7 @@ def measurement_covariance(x, sigma_v, floor, R):
     measurement_covariance_at_speed(x[2], sigma_v, floor, R)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def measurement_covariance_at_speed(v, sigma_v, floor, R):
     """`measurement_covariance` for a state of speed ``v`` (``R`` depends on nothing else)."""
     v2 = v * v

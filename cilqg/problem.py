@@ -57,6 +57,8 @@ class SolverSettings:
     soft_weight: float = 50.0  # GBSP: weight of the soft penalty w max(0, c)^2
     tol_inner: float = 1e-2    # inner loop: stop when the relative cost decrease is below this
     tol_x: float = 5e-2        # outer loop: converged when the plan moved less than this [state units]
+    backoff: float = 1e-3      # extra slack on each chance constraint [its units], room for the belief's change
+    speed_sensitivity: bool = True  # the tightening's first-order change with speed enters the inner loop
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12
@@ -137,6 +139,9 @@ class Plan:
     inner_iterations: int
     cost: float
     max_constraint: float     # largest linearized, tightened constraint value the solver saw
+    barrier_t: float = 0.0    # the barrier parameter t of the last inner loop
+    backoffs: int = 0         # outer iterations that backed off towards the last feasible plan
+    final_backoff: bool = False  # the returned plan is such a back-off (not the last inner loop's output)
     profile: dict = None      # phase -> seconds, when solved with profile=True
 
     @property
@@ -156,6 +161,8 @@ def _settings_vectors(problem, method, warm=False):
     fset[_k.F_Z] = problem.z if method.tighten else 0.0
     fset[_k.F_T0], fset[_k.F_MU], fset[_k.F_TMAX] = s.t0, s.mu, s.t_max
     fset[_k.F_T0_FEASIBLE] = s.t0_warm if warm else s.t0
+    fset[_k.F_BACKOFF] = s.backoff if method.tighten else 0.0
+    fset[_k.F_SPEED_SENS] = 1.0 if s.speed_sensitivity else 0.0
     fset[_k.F_DELTA], fset[_k.F_WEIGHT] = s.relax_delta, s.soft_weight
     fset[_k.F_TOL_INNER], fset[_k.F_TOL_X] = s.tol_inner, s.tol_x
     fset[_k.F_RHO0], fset[_k.F_RHO_MAX], fset[_k.F_MEAS_FLOOR] = s.rho0, s.rho_max, problem.meas_floor
@@ -199,7 +206,9 @@ def solve(problem, method="cilqg", warm_start=None, profile=False):
         prof_dict = {name: float(prof[i]) for i, name in enumerate(_k.PHASE_NAMES)}
     return Plan(method=m.name, states=X, controls=U, cov=Sigma, status=_k.STATUS_NAMES[int(stats[_k.S_STATUS])],
                 solve_ms=solve_ms, outer_iterations=int(stats[_k.S_OUTER]), inner_iterations=int(stats[_k.S_INNER]),
-                cost=float(stats[_k.S_COST]), max_constraint=float(stats[_k.S_CMAX]), profile=prof_dict)
+                cost=float(stats[_k.S_COST]), max_constraint=float(stats[_k.S_CMAX]),
+                barrier_t=float(stats[_k.S_T]), backoffs=int(stats[_k.S_BACKOFFS]),
+                final_backoff=bool(stats[_k.S_FINAL_BACKOFF]), profile=prof_dict)
 
 
 def closed_loop_covariance(problem, states, controls):

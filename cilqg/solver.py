@@ -15,14 +15,14 @@ from .model import NU, NW, NX, dynamics, rollout
 
 # --- solver settings (a float vector and an int vector, so the kernel has a fixed signature)
 F_DT, F_WHEELBASE, F_Z, F_T0, F_MU, F_TMAX, F_DELTA, F_WEIGHT, F_TOL_INNER, F_TOL_X, \
-    F_RHO0, F_RHO_MAX, F_MEAS_FLOOR, F_T0_FEASIBLE = range(14)
-N_FSET = 14
+    F_RHO0, F_RHO_MAX, F_MEAS_FLOOR, F_T0_FEASIBLE, F_BACKOFF, F_SPEED_SENS = range(16)
+N_FSET = 16
 I_MAX_OUTER, I_MAX_INNER, I_MAX_LS, I_COV_MODE, I_PENALTY = range(5)
 N_ISET = 5
 
 # --- outputs
-S_STATUS, S_OUTER, S_INNER, S_COST, S_CMAX, S_T = range(6)
-N_STATS = 6
+S_STATUS, S_OUTER, S_INNER, S_COST, S_CMAX, S_T, S_BACKOFFS, S_FINAL_BACKOFF = range(8)
+N_STATS = 8
 STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_INFEASIBLE, STATUS_NUMERICAL = 0, 1, 2, 3
 STATUS_NAMES = ("converged", "max_iterations", "infeasible", "numerical_failure")
 
@@ -66,6 +66,8 @@ def ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi, belief, fs
     kff, Kfb, Xn, Un = work
     Gx, mx, gx = cons[0], cons[1], cons[2]
     mode, delta, weight = iset[I_PENALTY], fset[F_DELTA], fset[F_WEIGHT]
+    if max_constraint(X, U, Gx, mx, gx, u_lo, u_hi) < 0.0:
+        delta = 0.0  # strictly feasible: the exact log barrier (the relaxation is for phase I only)
     J, cmax = evaluate(X, U, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, delta, weight)
     it = 0
     while it < iset[I_MAX_INNER]:
@@ -98,13 +100,15 @@ def ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi, belief, fs
 
 
 @njit(cache=True)
-def linearize_chance_constraints(X, Sigma, dSigma_dv, z, obstacles, cons):
+def linearize_chance_constraints(X, Sigma, dSigma_dv, z, obstacles, cons, backoff, speed_sensitivity):
     """Algorithm 3 at every step ``k = 1..N`` of the nominal.
 
-    ``Gg, mg`` are the geometric linearizations and ``gx`` the tightenings; the barrier sees
-    ``Gx x + mx + gx`` which adds the tightening's first-order change with the speed,
-    ``gamma(v) ~ gamma + dgamma/dv (v - v_bar)``: slowing down shrinks the belief, and the
-    inner loop can see it.
+    ``Gg, mg`` are the geometric linearizations and ``gx`` the tightenings.  The barrier sees
+    ``Gx x + mx + gx`` which adds (``speed_sensitivity = 1``) the tightening's first-order change
+    with the speed, ``gamma(v) ~ gamma + dgamma/dv (v - v_bar)``: slowing down shrinks the belief,
+    and the inner loop can see it (with 0, the paper's fixed tightening).  ``backoff`` is a small
+    extra slack on every chance constraint, room for the belief to change between outer iterations
+    so that the inner loop's plan stays feasible for its own belief.
     """
     Gx, mx, gx, Gg, mg, Ex, tight = cons
     poly_verts, poly_nv, poly_margin, mov_mean, mov_cov, mov_margin = obstacles
@@ -115,8 +119,10 @@ def linearize_chance_constraints(X, Sigma, dSigma_dv, z, obstacles, cons):
         for i in range(mx.shape[1]):
             for a in range(NX):
                 Gx[k, i, a] = Gg[k, i, a]
-            Gx[k, i, 2] += dg[i]
-            mx[k, i] = mg[k, i] - dg[i] * X[k, 2]
+            Gx[k, i, 2] += speed_sensitivity * dg[i]
+            mx[k, i] = mg[k, i] - speed_sensitivity * dg[i] * X[k, 2]
+            if tight[k, i]:
+                gx[k, i] += backoff
 
 
 @njit(cache=True)
@@ -138,11 +144,11 @@ def max_constraint(X, U, Gx, mx, gx, u_lo, u_hi):
 @njit(cache=True)
 def belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons, prof, profile, clk):
     """Algorithm 2 then Algorithm 3 along the nominal; returns its largest tightened constraint value."""
-    Sigma0, sigma_w, sigma_v, floor, cov_mode, _, dt, wheelbase = belief
+    Sigma0, sigma_w, sigma_v, floor, cov_mode, _, dt, wheelbase, backoff, speed_sensitivity = belief
     t0 = _now(clk) if profile else 0.0
     variance_propagation(X, U, Sigma0, sigma_w, sigma_v, floor, dt, wheelbase, cov_mode, Sigma, dSv)
     t0 = _lap(profile, clk, prof, P_VARIANCE, t0)
-    linearize_chance_constraints(X, Sigma, dSv, z, obstacles, cons)
+    linearize_chance_constraints(X, Sigma, dSv, z, obstacles, cons, backoff, speed_sensitivity)
     _lap(profile, clk, prof, P_CHANCE, t0)
     return max_constraint(X, U, cons[0], cons[1], cons[2], u_lo, u_hi)
 
@@ -182,7 +188,8 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
     z, mode = fset[F_Z], iset[I_PENALTY]
     clk = np.zeros(2, np.int64)
     t_begin = _now(clk) if profile else 0.0
-    belief = (Sigma0, sigma_w, sigma_v, fset[F_MEAS_FLOOR], iset[I_COV_MODE], z, fset[F_DT], fset[F_WHEELBASE])
+    belief = (Sigma0, sigma_w, sigma_v, fset[F_MEAS_FLOOR], iset[I_COV_MODE], z, fset[F_DT], fset[F_WHEELBASE],
+              fset[F_BACKOFF], fset[F_SPEED_SENS])
     A, B, W = np.empty((N, NX, NX)), np.empty((N, NX, NU)), np.empty((N, NX, NW))
     Gx, mx, gx = np.zeros((N + 1, nc, NX)), np.zeros((N + 1, nc)), np.zeros((N + 1, nc))
     Gg, mg = np.zeros((N + 1, nc, NX)), np.zeros((N + 1, nc))
@@ -196,12 +203,14 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
     t = fset[F_T0] if mode == BARRIER else 1.0
     rho = fset[F_RHO0]
     status, outer, inner, J = STATUS_MAX_ITER, 0, 0, np.inf
-    moved, was_feasible = np.inf, False
+    moved, was_feasible, backoffs, backed_off = np.inf, False, 0, False
     worst = np.full(4, np.inf)  # the violation of the last outer iterations, to stop a hopeless phase I
     while True:
         cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
                                       prof, profile, clk)                                  # Algorithms 2, 3
-        if mode == BARRIER and was_feasible and cmax >= 0.0:
+        backed_off = mode == BARRIER and was_feasible and cmax >= 0.0
+        if backed_off:
+            backoffs += 1
             # the plan outgrew its own belief: back off towards the last feasible plan
             Utry[:] = U
             beta = 0.5
@@ -225,6 +234,9 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
         feasible = cmax < 0.0
         if outer == 0 and feasible and mode == BARRIER:
             t = fset[F_T0_FEASIBLE]  # a strictly feasible warm start resumes the barrier schedule
+        # converged: at the final t, strictly feasible for its own belief, and barely moved.  Either
+        # the last inner loop's plan stands as it came out (a stationary point of its barrier
+        # problem), or the back-off stopped it on the boundary of its own belief's chance constraint.
         if (mode != BARRIER or (t >= fset[F_TMAX] and feasible)) and moved < fset[F_TOL_X]:
             status = STATUS_CONVERGED
             break
@@ -253,7 +265,11 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
     if status != STATUS_NUMERICAL and cmax >= 0.0:
         status = STATUS_INFEASIBLE
     stats[S_STATUS], stats[S_OUTER], stats[S_INNER] = status, outer, inner
+    if backed_off:  # the cost of the plan returned, on its own linearization
+        J = evaluate(X, U, ref, Qk, Rm, Gx, mx, gx, u_lo, u_hi, mode, t, 0.0 if cmax < 0.0 else fset[F_DELTA],
+                     fset[F_WEIGHT])[0]
     stats[S_COST], stats[S_CMAX], stats[S_T] = J, cmax, t
+    stats[S_BACKOFFS], stats[S_FINAL_BACKOFF] = backoffs, backed_off
     if profile:
         prof[P_TOTAL] += _now(clk) - t_begin
 
@@ -266,7 +282,8 @@ def braking_violation(x0, Ub, Sigma0, sigma_w, sigma_v, u_lo, u_hi, obstacles, f
     X, S, dS = np.empty((N + 1, NX)), np.empty((N + 1, NX, NX)), np.empty((N + 1, NX, NX))
     cons = (np.zeros((N + 1, nc, NX)), np.zeros((N + 1, nc)), np.zeros((N + 1, nc)), np.zeros((N + 1, nc, NX)),
             np.zeros((N + 1, nc)), np.zeros((N + 1, nc, 2, 2)), np.zeros((N + 1, nc), dtype=np.bool_))
-    belief = (Sigma0, sigma_w, sigma_v, fset[F_MEAS_FLOOR], iset[I_COV_MODE], fset[F_Z], fset[F_DT], fset[F_WHEELBASE])
+    belief = (Sigma0, sigma_w, sigma_v, fset[F_MEAS_FLOOR], iset[I_COV_MODE], fset[F_Z], fset[F_DT], fset[F_WHEELBASE],
+              fset[F_BACKOFF], fset[F_SPEED_SENS])
     rollout(x0, Ub, fset[F_DT], fset[F_WHEELBASE], X)
     return belief_and_constraints(x0, X, Ub, S, dS, fset[F_Z], obstacles, u_lo, u_hi, belief, cons,
                                   np.zeros(N_PHASES), False, np.zeros(2, np.int64))

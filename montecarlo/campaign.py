@@ -200,6 +200,22 @@ def _error_result(method, index, tb):
     return EpisodeResult(method=method, index=int(index), status=EPISODE_ERROR, error=tb)
 
 
+_WARM = set()
+
+
+def _warm_up(scenario, method):
+    """One untimed solve per process and method: the first call of the kernels loads (or, with no
+    cache yet, compiles) them, which must not be recorded as an episode's solve time."""
+    if method in _WARM:
+        return
+    from cilqg.problem import solve
+    try:
+        solve(scenario.problem(), method)
+    except Exception:  # the episode itself will record what goes wrong
+        pass
+    _WARM.add(method)
+
+
 def _run_task(task):
     """Run one batch; never raises (an exception becomes the episodes' error status)."""
     from .episode import run_episode
@@ -210,6 +226,7 @@ def _run_task(task):
     except Exception:
         tb = traceback.format_exc()
         return [_Outcome(_error_result(task.method, i, tb)) for i in task.indices]
+    _warm_up(scenario, task.method)
     for i in task.indices:
         try:
             res = run_episode(scenario, task.method, i, task.seed, keep_plans=True)
@@ -510,6 +527,9 @@ def _execute(store, run_dir, scenario_arg, plan, backend, dask, progress, on_epi
     from tqdm import tqdm
     bar = tqdm(total=n_total, initial=n_total - n_pending, unit="ep", file=sys.stderr, dynamic_ncols=True,
                disable=not (progress and sys.stderr.isatty()), smoothing=0.05)
+    for m in methods:   # compile (or load) the kernels here first: workers then load the on-disk cache
+        if pending[m]:
+            _warm_up(scenario, m)
     if in_process or not tasks:
         stream = _iter_inprocess(tasks)
     elif dask is not None:

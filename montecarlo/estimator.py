@@ -1,6 +1,7 @@
 """The estimator in the loop: filterpy's ExtendedKalmanFilter with the planner's own model functions.
 
-Predict: the nonlinear model ``f(x, u, 0)`` with ``F = A`` and ``Q = W Sigma_w W^T``.  Update: ``H``
+Predict: the nonlinear model ``f(x, u, 0)`` with ``F = A`` and ``Q = W Sigma_w W^T``, knowing, like
+the truth, that the vehicle does not reverse (a braking command beyond a standstill stops it).  Update: ``H``
 and ``R = V Sigma_v V^T`` (+ the scenario's noise floor) evaluated at the predicted estimate (the
 filter does not know the true speed).  Every function comes from `cilqg.model`, the same one the
 planner uses.
@@ -9,6 +10,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from cilqg.model import NX, jacobians, measure, measurement_matrices, measurement_noise, step
+from .simulator import non_reversing
 
 
 class BicycleEKF(ExtendedKalmanFilter):
@@ -30,7 +32,7 @@ class BicycleEKF(ExtendedKalmanFilter):
     def step(self, u, y):
         """One predict with control ``u`` and one update with measurement ``y``."""
         sc = self.scenario
-        self._u = np.asarray(u, dtype=float)
+        self._u = np.array([non_reversing(u[0], self.x[2, 0], sc.dt), u[1]], dtype=float)
         A, _, W = jacobians(self.x[:, 0], self._u, dt=sc.dt, wheelbase=sc.wheelbase)
         self.F = A
         self.Q = W @ sc.actuator_cov @ W.T

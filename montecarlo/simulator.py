@@ -64,6 +64,11 @@ def observe_obstacles(scenario, world, streams):
                      for j, ob in enumerate(scenario.moving_obstacles)]).reshape(-1, 2)
 
 
+def non_reversing(accel, speed, dt):
+    """The acceleration actually achieved: the vehicle brakes to a standstill at most, never reverses."""
+    return max(accel, -max(speed, 0.0) / dt)
+
+
 def advance(scenario, world, u, streams):
     """Apply ``u`` with sampled actuator noise for one step; returns the new world and the applied input.
 
@@ -71,7 +76,7 @@ def advance(scenario, world, u, streams):
     acceleration is limited so that the speed ends the step at zero at the lowest.
     """
     w = gaussian(streams["actuator"], scenario.actuator_cov)
-    a_eff = max(u[0] + w[0], -world.x[2] / scenario.dt)
+    a_eff = non_reversing(u[0] + w[0], world.x[2], scenario.dt)
     w = np.array([a_eff - u[0], w[1]])
     x = step(world.x, u, w, dt=scenario.dt, wheelbase=scenario.wheelbase)
     x[2] = max(x[2], 0.0)

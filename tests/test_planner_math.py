@@ -25,7 +25,7 @@ from cilqg.model import NU, NW, NX, jacobians, measure, measurement_matrices, me
 from cilqg.problem import control_bounds, get_method, solve, _settings_vectors
 from scenarios.loader import load
 
-DT, L = 0.2, 2.5
+L = 2.5  # wheelbase of the unit tests [m]
 
 
 def kappa_of(delta, wheelbase=L):
@@ -694,23 +694,28 @@ def barrier_problem(prob, X, U, method="cilqg"):
     Sigma, dSv = np.zeros((N + 1, NX, NX)), np.zeros((N + 1, NX, NX))
     belief = (np.ascontiguousarray(prob.cov0, float), np.ascontiguousarray(prob.sigma_w, float),
               np.ascontiguousarray(prob.sigma_v, float), float(prob.meas_floor), int(m.covariance),
-              float(fset[K.F_Z]), float(prob.dt), float(prob.wheelbase))
+              float(fset[K.F_Z]), float(prob.dt), float(prob.wheelbase), float(fset[K.F_BACKOFF]),
+              float(fset[K.F_SPEED_SENS]))
     K.belief_and_constraints(np.ascontiguousarray(prob.x0, float), X.copy(), U.copy(), Sigma, dSv, fset[K.F_Z],
                              prob.obstacle_arrays(), u_lo, u_hi, belief, cons, np.zeros(K.N_PHASES), False,
                              np.zeros(2, np.int64))
     return cons[:3], u_lo, u_hi
 
 
-def total_cost(prob, cons, u_lo, u_hi, U, with_constraints=True):
-    """J(U): rollout, tracking cost, and (optionally) the barrier of every constraint at t = t_max."""
+def total_cost(prob, cons, u_lo, u_hi, U, with_constraints=True, delta=None, t=None):
+    """J(U): rollout, tracking cost, and (optionally) the barrier of every constraint at t = t_max.
+
+    ``delta`` is the barrier's relaxation (default: the settings'); an inner loop that starts from a
+    strictly feasible plan uses the exact log barrier, ``delta = 0``."""
     N = prob.horizon
     X = np.empty((N + 1, NX))
     model.rollout(np.ascontiguousarray(prob.x0, float), U, prob.dt, prob.wheelbase, X)
     Gx, mx, gx = cons
     ref, Q, R = (np.ascontiguousarray(a, float) for a in (prob.ref, prob.Q, prob.R))
     if with_constraints:
-        return ilqr.evaluate(X, U, ref, Q, R, Gx, mx, gx, u_lo, u_hi, BARRIER, prob.settings.t_max,
-                             prob.settings.relax_delta, 0.0)
+        return ilqr.evaluate(X, U, ref, Q, R, Gx, mx, gx, u_lo, u_hi, BARRIER,
+                             prob.settings.t_max if t is None else t,
+                             prob.settings.relax_delta if delta is None else delta, 0.0)
     big = np.full(NU, 1e9)   # soft penalty with zero weight: tracking cost only
     return ilqr.evaluate(X, U, ref, Q, R, Gx, mx, gx, -big, big, SOFT, 1.0, 1.0, 0.0)
 
@@ -726,24 +731,35 @@ def fd_gradient(f, U, h=1e-7):
     return g
 
 
-@pytest.mark.parametrize("name", ["two-static", "dynamic"])
-def test_converged_plan_is_stationary_for_its_barrier_problem(name):
+@pytest.mark.parametrize("name,method", [("two-static", "cilqr"), ("dynamic", "cilqr")])
+def test_converged_plan_is_stationary_for_its_barrier_problem(name, method):
+    """With tight tolerances, a converged plan that is the last inner loop's own output (no
+    back-off towards an earlier plan) is a stationary point of that inner loop's barrier problem.
+
+    (CILQG's belief grows with its own plan; where the inner loop's optimum outgrows it, the outer
+    loop backs off and stops on the boundary of the plan's own chance constraint instead — a
+    point where the barrier problem's gradient is blocked, not zero; `plan.final_backoff` says
+    so.  The inner loop and its barrier are the same for every method, so CILQR, whose
+    tightening does not depend on its plan, checks them.)"""
     sc = load(name)
     prob = sc.problem()
     prob.settings = dataclasses.replace(prob.settings, **TIGHT)
-    plan = solve(prob, "cilqg")
+    plan = solve(prob, method)
     assert plan.status == "converged"
+    assert not plan.final_backoff
     # The barrier problem of the last outer iteration is built at the nominal that iteration
     # started from: the plan after one outer iteration fewer (the solver is deterministic).
     prev_prob = sc.problem()
     prev_prob.settings = dataclasses.replace(prob.settings, max_outer=plan.outer_iterations - 1)
-    prev = solve(prev_prob, "cilqg")
-    cons, u_lo, u_hi = barrier_problem(prob, prev.states, prev.controls)
+    prev = solve(prev_prob, method)
+    cons, u_lo, u_hi = barrier_problem(prob, prev.states, prev.controls, method)
     U = np.ascontiguousarray(plan.controls)
-    J, cmax = total_cost(prob, cons, u_lo, u_hi, U)
+    _, c_start = total_cost(prob, cons, u_lo, u_hi, np.ascontiguousarray(prev.controls))
+    delta = 0.0 if c_start < 0.0 else prob.settings.relax_delta   # the solver's choice for that inner loop
+    J, cmax = total_cost(prob, cons, u_lo, u_hi, U, delta=delta, t=plan.barrier_t)
     assert J == pytest.approx(plan.cost, rel=1e-9)       # the reconstruction is the solver's problem
     assert cmax < 0.0                                    # and the plan is strictly feasible in it
-    grad_J = fd_gradient(lambda u: total_cost(prob, cons, u_lo, u_hi, u)[0], U)
+    grad_J = fd_gradient(lambda u: total_cost(prob, cons, u_lo, u_hi, u, delta=delta, t=plan.barrier_t)[0], U)
     grad_track = fd_gradient(lambda u: total_cost(prob, cons, u_lo, u_hi, u, False)[0], U)
     ratio = np.linalg.norm(grad_J) / np.linalg.norm(grad_track)
     # (for scale: a relaxed barrier term pushes back with slope at most 2/(t delta) while feasible)
