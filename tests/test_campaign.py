@@ -25,7 +25,7 @@ def scenario_file(tmp_path_factory):
     """two-static with a 20-step horizon and 8-step episodes."""
     text = (BUILTIN_DIR / "two-static.toml").read_text()
     text = re.sub(r"(?m)^horizon = 50\b", "horizon = 20", text)
-    text = re.sub(r"(?m)^steps = 60\b", "steps = 8", text)
+    text = re.sub(r"(?m)^steps = \d+\b", "steps = 8", text)
     assert "horizon = 20" in text and "steps = 8" in text
     path = tmp_path_factory.mktemp("scenario") / "small.toml"
     path.write_text(text)

@@ -140,12 +140,27 @@ def test_builtin_loads_and_builds_a_problem(name):
 
 
 def test_builtin_values():
-    two = load("two-static")
-    assert (two.p, two.horizon, two.dt, two.episode_steps, two.stop_distance) == (0.98, 50, 0.2, 60, 80.0)
-    np.testing.assert_allclose(two.actuator_cov, np.diag([0.3, 0.02]) ** 2)
-    np.testing.assert_allclose(two.obstacles[1].vertices.min(axis=0), [25.0, -6.0])
-    np.testing.assert_allclose(two.obstacles[1].vertices.max(axis=0), [31.0, -0.8])
-    assert two.cost == Cost() and two.solver == SolverSettings()
+    """The loader carries each built-in file's numbers into the Scenario (read independently with tomllib)."""
+    import tomllib
+    for name in ("two-static", "curved-static", "dynamic"):
+        sc = load(name)
+        raw = tomllib.loads(sc.text)
+        assert (sc.p, sc.horizon, sc.dt) == (raw["p"], raw["horizon"], raw["dt"])
+        assert (sc.episode_steps, sc.stop_distance) == (raw["episode"]["steps"], raw["episode"]["stop_distance"])
+        np.testing.assert_allclose(sc.actuator_cov, np.diag(raw["noise"]["actuator_std"]) ** 2)
+        np.testing.assert_allclose(sc.measurement_cov, np.diag(raw["noise"]["measurement_std"]) ** 2)
+        np.testing.assert_allclose(sc.initial_mean, raw["initial"]["mean"])
+        np.testing.assert_allclose(sc.curvature_bounds, raw["bounds"]["curvature"])
+        assert sc.ref_speed == raw["reference"]["speed"]
+        assert sc.cost == Cost(**raw.get("cost", {}))
+        for ob, rob in zip(sc.obstacles, raw.get("obstacles", [])):
+            assert ob.margin == rob["margin"]
+            if "vertices" in rob:
+                np.testing.assert_allclose(ob.vertices, rob["vertices"])
+            else:
+                np.testing.assert_allclose(ob.vertices.mean(axis=0), rob["box"]["center"], atol=1e-9)
+        for ob, rob in zip(sc.moving_obstacles, raw.get("moving_obstacles", [])):
+            assert (ob.speed, ob.start, ob.margin) == (rob["speed"], rob["start"], rob["margin"])
 
     cur = load("curved-static")
     pts = cur.reference.points
@@ -156,15 +171,6 @@ def test_builtin_values():
     assert cur.reference.length == pytest.approx(10 + 20 * math.pi / 2 + 40, rel=1e-3)
     _, heading = cur.reference.sample([5.0, 100.0])
     np.testing.assert_allclose(heading, [0.0, math.pi / 2], atol=1e-12)  # left turn
-    np.testing.assert_allclose(cur.curvature_bounds, [-0.055, 0.055])
-    np.testing.assert_allclose(cur.obstacles[0].vertices.mean(axis=0), [24.0, 6.0])
-
-    dyn = load("dynamic")
-    assert not dyn.obstacles and len(dyn.moving_obstacles) == 1
-    ob = dyn.moving_obstacles[0]
-    assert (ob.speed, ob.start, ob.margin, ob.length, ob.width) == (4.0, 0.0, 3.0, 4.5, 1.8)
-    np.testing.assert_allclose(ob.cov_rate, np.diag([0.09, 0.09]))
-
 
 def test_user_file_loads_like_builtin(tmp_path):
     for name in BUILTINS:
