@@ -2,6 +2,28 @@
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _project(points, s_cum, px, py):
+    """Arclength of the closest point of the polyline to ``(px, py)``; the end segments extend."""
+    n = points.shape[0] - 1
+    best, best_s = np.inf, 0.0
+    for j in range(n):
+        ax, ay = points[j, 0], points[j, 1]
+        ex, ey = points[j + 1, 0] - ax, points[j + 1, 1] - ay
+        L2 = max(ex * ex + ey * ey, 1e-300)
+        t = ((px - ax) * ex + (py - ay) * ey) / L2
+        if j > 0:
+            t = max(t, 0.0)
+        if j < n - 1:
+            t = min(t, 1.0)
+        dx, dy = ax + t * ex - px, ay + t * ey - py
+        d = dx * dx + dy * dy
+        if d < best:
+            best, best_s = d, s_cum[j] + t * np.sqrt(L2)
+    return best_s
 
 
 @dataclass(frozen=True)
@@ -33,17 +55,7 @@ class Path:
 
     def project(self, p):
         """Arclength of the point of the path closest to ``p`` (the ends extended)."""
-        a, b = self.points[:-1], self.points[1:]
-        ab = b - a
-        L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
-        t = np.sum((np.asarray(p, dtype=float)[None, :] - a) * ab, axis=1) / L2
-        lo = np.where(np.arange(len(t)) == 0, -np.inf, 0.0)
-        hi = np.where(np.arange(len(t)) == len(t) - 1, np.inf, 1.0)
-        t = np.clip(t, lo, hi)
-        closest = a + t[:, None] * ab
-        d = np.sum((closest - p) ** 2, axis=1)
-        j = int(np.argmin(d))
-        return float(self._s[j] + t[j] * np.sqrt(L2[j]))
+        return float(_project(self.points, self._s, float(p[0]), float(p[1])))
 
 
 def arc_points(center, radius, start_angle, end_angle, spacing=0.5):
