@@ -1,0 +1,149 @@
+"""Replay: campaign logging policies, re-recording an episode from its seed, and the replay command."""
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from montecarlo import cli
+from montecarlo.campaign import run_campaign
+from montecarlo.profiling import PHASES, profile
+from montecarlo.store import Store
+from scenarios.loader import BUILTIN_DIR, load, loads
+
+
+@pytest.fixture(scope="module")
+def small_scenario(tmp_path_factory):
+    """two-static with a 20-step horizon and 10-step episodes: some episodes violate, some do not."""
+    text = (BUILTIN_DIR / "two-static.toml").read_text()
+    text = re.sub(r"(?m)^horizon = 50\b", "horizon = 20", text)
+    text = re.sub(r"(?m)^steps = \d+\b", "steps = 10", text)
+    # start close to the gap so that ten steps reach it
+    text = re.sub(r"(?m)^mean = \[0\.0, 0\.0, 6\.0, 0\.0\]", "mean = [14.0, 0.0, 6.0, 0.0]", text)
+    path = tmp_path_factory.mktemp("scenario") / "short.toml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def violations_run(small_scenario, tmp_path_factory):
+    out = tmp_path_factory.mktemp("viol") / "run"
+    res = run_campaign(small_scenario, "cilqr", 10, 1, 3, out, log="violations", progress=False)
+    return out, res
+
+
+def test_log_violations_writes_exactly_the_violating_episodes(violations_run):
+    out, _ = violations_run
+    with Store(out) as store:
+        rows = store.episode_rows("cilqr")
+    violating = {r["idx"] for r in rows if r["any_violation"] or r["any_collision"]}
+    logged = {r["idx"] for r in rows if r["rrd"] and r["mcap"]}
+    assert violating, "the scenario should make CILQR violate in some episodes"
+    assert len(violating) < len(rows), "and not in all of them"
+    assert logged == violating
+    files = {p.name for p in (Path(out) / "episodes").iterdir()}
+    assert files == {f"cilqr-{i}.{ext}" for i in violating for ext in ("mcap", "rrd")}
+    for r in rows:
+        if r["idx"] in logged:  # the store points to complete files
+            for rel in (r["rrd"], r["mcap"]):
+                assert (Path(out) / rel).is_file() and not (Path(out) / (rel + ".part")).exists()
+
+
+def test_recorded_episode_matches_the_store(violations_run):
+    out, _ = violations_run
+    with Store(out) as store:
+        row = next(r for r in store.episode_rows("cilqr") if r["mcap"])
+        steps = [s for s in store.step_rows("cilqr") if s["idx"] == row["idx"]]
+    with open(Path(out) / row["mcap"], "rb") as f:
+        reader = make_reader(f)
+        import json
+        states = [json.loads(m.data)["true_state"] for _, ch, m in reader.iter_messages(topics=["/state"])]
+    assert len(states) == len(steps) == row["steps"]
+    stored = np.array([np.frombuffer(s["true_state"], "<f8") for s in steps])
+    np.testing.assert_allclose(np.array(states, dtype=float), stored, rtol=0, atol=1e-12)
+
+
+def test_record_reproduces_the_campaign_row_from_its_seed(violations_run, small_scenario, tmp_path, capsys):
+    out, _ = violations_run
+    with Store(out) as store:
+        row = store.episode_rows("cilqr")[4]
+        steps = [s for s in store.step_rows("cilqr") if s["idx"] == row["idx"]]
+    rc = cli.main(["record", small_scenario, "--method", "cilqr", "--episode", str(row["idx"]), "--seed", "3",
+                   "--out", str(tmp_path)])
+    assert rc == 0
+    mcap = tmp_path / "episodes" / f"cilqr-{row['idx']}.mcap"
+    assert mcap.is_file() and (tmp_path / "episodes" / f"cilqr-{row['idx']}.rrd").is_file()
+    import json
+    with open(mcap, "rb") as f:
+        msgs = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/state"])]
+    assert len(msgs) == len(steps)
+    for msg, s in zip(msgs, steps):
+        np.testing.assert_array_equal(np.array(msg["true_state"], float), np.frombuffer(s["true_state"], "<f8"))
+        np.testing.assert_array_equal(np.array(msg["estimate"], float), np.frombuffer(s["estimate"], "<f8"))
+
+
+def test_replay_print_picks_the_first_violating_episode(violations_run, capsys):
+    out, _ = violations_run
+    assert cli.main(["replay", str(out), "--print"]) == 0
+    text = capsys.readouterr().out
+    with Store(out) as store:
+        first = min(r["idx"] for r in store.episode_rows("cilqr") if r["rrd"])
+    assert f"cilqr-{first}.rrd" in text and f"cilqr-{first}.mcap" in text
+
+
+def test_replay_without_recordings_is_a_usage_error(small_scenario, tmp_path, capsys):
+    out = tmp_path / "run"
+    run_campaign(small_scenario, "cilqg", 2, 1, 0, out, log="none", progress=False)
+    assert cli.main(["replay", str(out), "--print"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no recorded" in err
+    assert cli.main(["replay", str(tmp_path / "missing")]) == 2
+
+
+def test_killed_worker_leaves_no_file_the_store_points_to(small_scenario, tmp_path):
+    """SIGKILL a campaign that logs every episode while it runs; every file the store points to is complete."""
+    out = tmp_path / "run"
+    code = textwrap.dedent(f"""
+        from montecarlo.campaign import run_campaign
+        run_campaign({small_scenario!r}, "cilqg", 40, 1, 0, {str(out)!r}, log="all", progress=False)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        ep = out / "episodes"
+        if ep.is_dir() and len(list(ep.glob("*.rrd"))) >= 2:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    with Store(out) as store:
+        rows = store.episode_rows()
+    assert rows, "the campaign should have finished a few episodes before the kill"
+    for r in rows:
+        for rel in (r["rrd"], r["mcap"]):
+            if rel:
+                assert (out / rel).is_file()
+    with open(out / rows[0]["mcap"], "rb") as f:
+        assert sum(1 for _ in make_reader(f).iter_messages(topics=["/state"])) == rows[0]["steps"]
+    pointed = {r["rrd"] for r in rows if r["rrd"]} | {r["mcap"] for r in rows if r["mcap"]}
+    finals = {str(p.relative_to(out)) for p in (out / "episodes").glob("*") if not p.name.endswith(".part")}
+    assert pointed <= finals
+
+
+def test_profile_phases_add_up_to_the_measured_total():
+    out = profile(load("two-static"), "cilqg", runs=15)
+    phases = out["phases"]
+    assert set(phases) == set(PHASES) | {"bookkeeping"}
+    measured = sum(phases[p]["median_ms"] for p in PHASES)
+    # the five timed phases account for the solve's measured total within 10 % (the rest is bookkeeping)
+    assert 0.9 * out["total_ms"] <= measured <= 1.0001 * out["total_ms"]
+    assert measured + phases["bookkeeping"]["median_ms"] == pytest.approx(out["total_ms"])
+    assert all(phases[p]["median_ms"] > 0.0 for p in PHASES)
+    assert out["outer_iterations"] >= 1 and out["inner_iterations"] >= out["outer_iterations"]
