@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit
 
 from .linalg import sandwich, sandwich_noise, spd_inverse, symmetrize
-from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed
+from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed, speed_jacobians
 
 COV_NONE = 0    # CILQR: deterministic, Sigma = 0
 COV_CLOSED = 1  # CILQG, GBSP: prior and measurement update
@@ -113,24 +113,6 @@ def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
             out[i, j] += two_v * t2[i, j]
 
 
-_EPS_V = 1e-6  # [m/s] step of the forward difference in the speed
-
-
-@njit(cache=True, inline='always')
-def speed_difference(A1, W1, Ae1, We1, dA, dW):
-    """``dA = (A(v + eps) - A(v)) / eps``, ``dW`` alike, from `model.jacobians_at` at ``v`` and ``v + eps``.
-
-    `model.speed_jacobians` is the analytic derivative; it agrees to the difference's ``O(eps)``
-    truncation error, but the solver's plans are sensitive enough to that ~1e-6 relative change
-    (one built-in scenario and method ends elsewhere) that the difference is kept.
-    """
-    for i in range(NX):
-        for j in range(NX):
-            dA[i, j] = (Ae1[0, i, j] - A1[0, i, j]) / _EPS_V
-        for j in range(NW):
-            dW[i, j] = (We1[0, i, j] - W1[0, i, j]) / _EPS_V
-
-
 @njit(cache=True, inline='always')
 def _store(dst, k, src):
     """``dst[k] = src`` for a ``(4, 4)`` block (no row view)."""
@@ -160,8 +142,8 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
 
     ``dSigma_dv[k]`` is the tangent of ``Sigma_k`` along a uniform change of the nominal speed
     (every ``v_j``, ``j <= k``, moved together): ERRATA item 3's dependence of the belief on the
-    nominal, to first order.  Propagated alongside, with ``A' = dA/dv``, ``W' = dW/dv`` by a forward
-    difference in ``v`` (`speed_difference`)::
+    nominal, to first order.  Propagated alongside, with ``A' = dA/dv``, ``W' = dW/dv``
+    (`model.speed_jacobians`)::
 
         dSigma^p = A dSigma^m A^T + A' Sigma^m A^T + A Sigma^m A'^T + W' Sigma_w W^T + W Sigma_w W'^T
         dSigma^m = (I - K H) dSigma^p (I - K H)^T + K dR K^T,   dR = 2 v Sigma_v
@@ -177,7 +159,6 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
         return ok
     # scratch allocated once per call; the step loop below makes no views of the trajectories
     A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
-    Ae1, Be1, We1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
     A, W = A1[0], W1[0]
     blk = np.empty((14, NX, NX))
     dA, R, Sm, dSm, Sp, dSp, K, IKH = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
@@ -192,8 +173,7 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     for k in range(N):
         v, th, a, delta = X[k, 2], X[k, 3], U[k, 0], U[k, 1]
         jacobians_at(v, th, a, delta, dt, wheelbase, A1, B1, W1, 0)
-        jacobians_at(v + _EPS_V, th, a, delta, dt, wheelbase, Ae1, Be1, We1, 0)
-        speed_difference(A1, W1, Ae1, We1, dA, dW)
+        speed_jacobians(v, th, a, delta, dt, wheelbase, dA, dW)
         kalman_prior(Sm, A, W, sigma_w, Sp, t1, t3, t2)
         tangent_prior(Sm, dSm, A, dA, W, dW, sigma_w, dSp, t1, t3)
         updated = False

@@ -165,7 +165,7 @@ def speed_jacobians(v, theta, a, delta, dt, wheelbase, dA, dW):
         dW[:, 0] = T^2/2 (dPx_d/dv, dPy_d/dv, 0, 0)
         dW[:, 1] = (d T (2 P_phi + phi P_pp), d T (2 Qy_phi + phi Qy_pp), 0, T)
     and every other entry (the identity, ``A[3, 2] = k T``, ``W[2, 0] = T``) is constant in ``v``.
-    Algorithm 2 keeps its forward difference (`belief.speed_difference`); this is its exact limit.
+    Algorithm 2 (`belief.variance_propagation`) propagates its belief tangent with these.
     """
     k, d, phi, ct, st, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, a, delta, dt, wheelbase)
     dds, ddc = arc_factors_second(phi)

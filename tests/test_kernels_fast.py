@@ -54,20 +54,6 @@ def test_speed_jacobians_vs_central_difference():
         np.testing.assert_allclose(dW, (Wp - Wm) / (2 * h), rtol=1e-6, atol=1e-9)
 
 
-def test_belief_forward_difference_is_close_to_the_analytic_tangent():
-    rng = np.random.default_rng(8)
-    A1, B1, W1 = np.empty((1, 4, 4)), np.empty((1, 4, 2)), np.empty((1, 4, 2))
-    Ae, Be, We = np.empty((1, 4, 4)), np.empty((1, 4, 2)), np.empty((1, 4, 2))
-    dA, dW, dA_fd, dW_fd = np.empty((4, 4)), np.empty((4, 2)), np.empty((4, 4)), np.empty((4, 2))
-    for v, theta, a, delta in _states(rng, 100):
-        model.jacobians_at(v, theta, a, delta, DT, L, A1, B1, W1, 0)
-        model.jacobians_at(v + belief._EPS_V, theta, a, delta, DT, L, Ae, Be, We, 0)
-        belief.speed_difference(A1, W1, Ae, We, dA_fd, dW_fd)
-        model.speed_jacobians(v, theta, a, delta, DT, L, dA, dW)
-        np.testing.assert_allclose(dA_fd, dA, rtol=1e-4, atol=1e-8)
-        np.testing.assert_allclose(dW_fd, dW, rtol=1e-4, atol=1e-8)
-
-
 def _spd(rng, scale):
     M = rng.normal(size=(4, 4)) * scale
     return M @ M.T + 1e-3 * np.eye(4)
