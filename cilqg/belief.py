@@ -26,58 +26,12 @@ def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
             out[i, j] += wsw[i, j]
 
 
-@njit(cache=True)
-def kalman_update(Sigma_p, H, R, out, K, scratch):
-    """`eq:KF_measurement` (ERRATA item 1), Joseph form.
-
-    ``S = H Sigma^p H^T + R`` with ``R = V Sigma_v V^T``, ``K = Sigma^p H^T S^-1``,
-    ``Sigma^m = (I - K H) Sigma^p (I - K H)^T + K R K^T``; ``K`` receives the gain.
-    Returns False if ``S`` is singular.  ``scratch`` holds six ``(n, n)`` work blocks (``r = n``).
-    """
-    PHt, S, Sinv, IKH, tmp, krk = scratch
-    n = r = NX
-    for i in range(n):
-        for j in range(r):
-            s = 0.0
-            for k in range(n):
-                s += Sigma_p[i, k] * H[j, k]
-            PHt[i, j] = s
-    for i in range(r):
-        for j in range(r):
-            s = R[i, j]
-            for k in range(n):
-                s += H[i, k] * PHt[k, j]
-            S[i, j] = s
-    if not spd_inverse(S, Sinv, tmp):
-        return False
-    for i in range(n):
-        for j in range(r):
-            s = 0.0
-            for k in range(r):
-                s += PHt[i, k] * Sinv[k, j]
-            K[i, j] = s
-    for i in range(n):
-        for j in range(n):
-            s = 1.0 if i == j else 0.0
-            for k in range(r):
-                s -= K[i, k] * H[k, j]
-            IKH[i, j] = s
-    sandwich(IKH, Sigma_p, out, tmp)
-    sandwich(K, R, krk, tmp)
-    for i in range(n):
-        for j in range(n):
-            out[i, j] += krk[i, j]
-    symmetrize(out)
-    return True
-
-
 @njit(cache=True, inline='always')
 def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
-    """`kalman_update` for ``H = I``, the measurement model of `model.measurement_jacobians`.
+    """`eq:KF_measurement` (ERRATA item 1) for ``H = I``, the measurement model of `model.measurement_jacobians`.
 
     ``S = Sigma^p + R``, ``K = Sigma^p S^-1``, ``Sigma^m = (I - K) Sigma^p (I - K)^T + K R K^T``;
-    ``K`` and ``IKH = I - K`` receive the gain.  The same arithmetic as `kalman_update` with
-    ``H = I`` (its products with the ones and zeros of ``H`` are exact), without them.
+    ``K`` and ``IKH = I - K`` receive the gain; returns False if ``S`` is singular.
     """
     for i in range(NX):
         for j in range(NX):

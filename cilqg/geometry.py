@@ -106,6 +106,30 @@ def is_convex_ccw(poly, tol=1e-12):
     return bool(np.all(cross > tol))
 
 
+def confidence_radius2(p):
+    """Squared Mahalanobis radius of the p-region of a 2-D Gaussian, ``chi2_2^-1(p)`` (ERRATA item 12)."""
+    from scipy.stats import chi2
+    return float(chi2.ppf(p, 2))
+
+
+def grown_polygon(vertices, margin, max_step=np.pi / 24):
+    """Boundary ``(n, 2)`` of a convex CCW polygon grown by a disc of radius ``margin`` (Minkowski sum):
+    the edge of an obstacle's safety margin."""
+    verts = np.asarray(vertices, dtype=float)
+    if margin <= 0:
+        return verts.copy()
+    nv = len(verts)
+    out = []
+    for i in range(nv):
+        e_in, e_out = verts[i] - verts[i - 1], verts[(i + 1) % nv] - verts[i]
+        a0 = np.arctan2(-e_in[0], e_in[1])    # outward normal (ey, -ex) of a CCW edge
+        a1 = np.arctan2(-e_out[0], e_out[1])
+        da = (a1 - a0) % (2 * np.pi)
+        ang = a0 + np.linspace(0.0, da, max(2, int(np.ceil(da / max_step)) + 1))
+        out.append(verts[i] + margin * np.column_stack([np.cos(ang), np.sin(ang)]))
+    return np.vstack(out)
+
+
 def ellipse_points(mean, cov, radius2, n=48):
     """Boundary ``(n+1, 2)`` of ``{x: (x-mean)^T cov^-1 (x-mean) = radius2}`` (closed polyline)."""
     vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))

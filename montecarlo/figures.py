@@ -49,7 +49,7 @@ import os
 
 import numpy as np
 
-from cilqg.geometry import ellipse_points
+from cilqg.geometry import confidence_radius2, ellipse_points, grown_polygon
 
 DEFAULT_OUT = os.path.join("logs", "figures")
 DPI = 150
@@ -100,29 +100,6 @@ def _label(method):
 
 
 # ============================================================================ geometry helpers
-def ellipse_radius2(p):
-    """Squared Mahalanobis radius of the p-region of a 2-D Gaussian: ``chi2_2^-1(p) = -2 ln(1 - p)``."""
-    from scipy.stats import chi2
-    return float(chi2.ppf(p, 2))
-
-
-def grown_polygon(vertices, margin, max_step=np.pi / 24):
-    """Boundary of a convex CCW polygon grown by a disc of radius ``margin`` (Minkowski sum), ``(n, 2)``."""
-    verts = np.asarray(vertices, dtype=float)
-    if margin <= 0:
-        return verts.copy()
-    nv = len(verts)
-    out = []
-    for i in range(nv):
-        e_in, e_out = verts[i] - verts[i - 1], verts[(i + 1) % nv] - verts[i]
-        a0 = np.arctan2(-e_in[0], e_in[1])    # outward normal (ey, -ex) of a CCW edge
-        a1 = np.arctan2(-e_out[0], e_out[1])
-        da = (a1 - a0) % (2 * np.pi)
-        ang = a0 + np.linspace(0.0, da, max(2, int(np.ceil(da / max_step)) + 1))
-        out.append(verts[i] + margin * np.column_stack([np.cos(ang), np.sin(ang)]))
-    return np.vstack(out)
-
-
 def _steps(n, stride):
     """``0, stride, 2 stride, ..., n`` (always including ``n``)."""
     ks = list(range(0, n + 1, stride))
@@ -400,7 +377,7 @@ def plot_plan(scenario, problem, plans, path, stride=None, covariance="closed"):
     if covariance not in ("closed", "own"):
         raise ValueError(f"covariance must be 'closed' or 'own', got {covariance!r}")
     plt = _pyplot()
-    r2 = ellipse_radius2(problem.p)
+    r2 = confidence_radius2(problem.p)
     N = problem.horizon
     stride = stride or (2 if N <= 30 else 3)
     steps = _steps(N, stride)
@@ -560,7 +537,7 @@ def _row_major(items, ncol):
 def _ellipse_note(p):
     from scipy.stats import norm
     return (f"Ellipses: the p-region of the 2-D position belief, Mahalanobis radius √χ²₂⁻¹(p) = "
-            f"{np.sqrt(ellipse_radius2(p)):.2f}. Each obstacle constraint is tightened by Φ⁻¹(p) = "
+            f"{np.sqrt(confidence_radius2(p)):.2f}. Each obstacle constraint is tightened by Φ⁻¹(p) = "
             f"{norm.ppf(p):.2f} standard deviations along its own gradient only, so the ellipse of a plan that "
             f"satisfies every chance constraint can still reach into the light red margin.")
 
@@ -579,7 +556,7 @@ def _obstacle_bbox(problem):
 def _topdown_panel(ax, solved, methods, stride, covs=None, labels=None, fill=0.10, legend=None):
     """Static obstacles, reference and the methods' plans with ellipses; returns the drawn points."""
     pb, sc = solved.problem, solved.scenario
-    r2 = ellipse_radius2(pb.p)
+    r2 = confidence_radius2(pb.p)
     covs, labels = covs or {}, labels or {}
     _draw_static(ax, pb, legend)
     _draw_reference(ax, sc, pb, legend)
@@ -730,7 +707,7 @@ def _fig5(plt, solved):
     from cilqg.geometry import oriented_box
     methods = [m for m in ("cilqg", "gbsp", "cilqr", "open-cilqg") if m in solved.plans]
     pb, sc = solved.problem, solved.scenario
-    r2 = ellipse_radius2(pb.p)
+    r2 = confidence_radius2(pb.p)
     N = pb.horizon
     fig, gs = _gs_figure(plt, (11, 10), [1.0, 1.0, 1.0], ncols=2)
     ax_a = fig.add_subplot(gs[0, :])

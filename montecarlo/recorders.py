@@ -35,7 +35,7 @@ from pathlib import Path as _FsPath
 
 import numpy as np
 
-from cilqg.geometry import ellipse_points, oriented_box
+from cilqg.geometry import confidence_radius2, ellipse_points, grown_polygon, oriented_box
 from cilqg.problem import CONTROL_CONSTRAINT_NAMES
 
 APPLICATION_ID = "cilqg"
@@ -58,31 +58,6 @@ COLLISION_RGB = (255, 0, 255)
 
 
 # --------------------------------------------------------------------------- geometry helpers
-def confidence_radius2(p):
-    """Mahalanobis radius^2 of the 2-D p-confidence ellipse: ``chi2_2^{-1}(p) = -2 ln(1 - p)``."""
-    return -2.0 * math.log(1.0 - float(p))
-
-
-def offset_polygon(vertices, margin, arc_step=np.pi / 12):
-    """Boundary of the Minkowski sum of the convex CCW polygon ``vertices`` with a disc of radius ``margin``."""
-    v = np.asarray(vertices, dtype=float)
-    if margin <= 0.0:
-        return v.copy()
-    n = len(v)
-    out = []
-    for i in range(n):
-        prev_e = v[i] - v[i - 1]
-        next_e = v[(i + 1) % n] - v[i]
-        a0 = math.atan2(-prev_e[0], prev_e[1])  # outward normal (ey, -ex) of the incoming edge
-        a1 = math.atan2(-next_e[0], next_e[1])  # ... of the outgoing edge
-        if a1 < a0:
-            a1 += 2.0 * np.pi
-        m = max(1, int(math.ceil((a1 - a0) / arc_step)))
-        ang = np.linspace(a0, a1, m + 1)
-        out.append(v[i] + margin * np.column_stack([np.cos(ang), np.sin(ang)]))
-    return np.concatenate(out, axis=0)
-
-
 def hatch_polygon(vertices, spacing):
     """Segments ``(n, 2, 2)`` that fill the convex polygon ``vertices`` with diagonal lines ``spacing`` apart."""
     v = np.asarray(vertices, dtype=float)
@@ -136,7 +111,7 @@ class _Scene:
         self.ellipse_every = ellipse_every
         self.n_ell = ellipse_points_n
         self.obstacles = [np.asarray(o.vertices, dtype=float) for o in scenario.obstacles]
-        self.margins = [offset_polygon(o.vertices, o.margin) for o in scenario.obstacles]
+        self.margins = [grown_polygon(o.vertices, o.margin) for o in scenario.obstacles]
         self.reference = np.asarray(scenario.reference.points, dtype=float)
         self.moving_paths = [np.asarray(ob.path.points, dtype=float) for ob in scenario.moving_obstacles]
 
@@ -495,7 +470,7 @@ def scene_bounds(scenario, trajectory=None, extra=()):
     mean paths over the same time.  ``extra``: more point arrays to include.
     """
     ref = scenario.reference
-    pts = [offset_polygon(o.vertices, o.margin) for o in scenario.obstacles]
+    pts = [grown_polygon(o.vertices, o.margin) for o in scenario.obstacles]
     x0 = np.asarray(scenario.initial_mean, float)[:2]
     s0 = ref.project(x0)
     pts.append(x0)

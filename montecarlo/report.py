@@ -401,8 +401,8 @@ def _fan_selection(md, max_paths, rng):
 
 
 def _grown(vertices, margin):
-    from .recorders import offset_polygon
-    return offset_polygon(vertices, margin)
+    from cilqg.geometry import grown_polygon
+    return grown_polygon(vertices, margin)
 
 
 def plot_fan(data, scenario, path, max_paths=MAX_FAN_PATHS, seed=0):

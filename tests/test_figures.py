@@ -5,6 +5,7 @@ import struct
 import numpy as np
 import pytest
 
+from cilqg import geometry
 from cilqg.problem import METHODS, closed_loop_covariance, plan_margins, solve
 from montecarlo import cli, figures
 from scenarios.loader import builtin_names, load
@@ -29,18 +30,18 @@ def leftovers(folder):
 # --------------------------------------------------------------------------- helpers
 def test_ellipse_radius_is_chi2_two_dof():
     for p in (0.5, 0.9, 0.98):
-        assert figures.ellipse_radius2(p) == pytest.approx(-2.0 * np.log(1.0 - p), rel=1e-12)
+        assert geometry.confidence_radius2(p) == pytest.approx(-2.0 * np.log(1.0 - p), rel=1e-12)
 
 
 def test_grown_polygon_is_the_minkowski_sum_with_a_disc():
     square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.0, 1.0]])
     r = 0.5
-    g = figures.grown_polygon(square, r)
+    g = geometry.grown_polygon(square, r)
     x, y = g[:, 0], g[:, 1]
     area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
     assert area == pytest.approx(2.0 + 2 * (2.0 + 1.0) * r + np.pi * r ** 2, rel=2e-3)
     assert g.min(axis=0) == pytest.approx([-r, -r]) and g.max(axis=0) == pytest.approx([2 + r, 1 + r])
-    assert np.array_equal(figures.grown_polygon(square, 0.0), square)
+    assert np.array_equal(geometry.grown_polygon(square, 0.0), square)
 
 
 def test_constraint_function_matches_plan_margins():

@@ -2,7 +2,6 @@
 
 * ``model.speed_jacobians`` (analytic ``dA/dv``, ``dW/dv``) and ``model.arc_factors_second``
   against central finite differences, including curvature ~ 0 and speed ~ 0;
-* ``belief.kalman_update_identity`` (the ``H = I`` update) against the general ``kalman_update``;
 * ``ilqr.forward_cost`` (rollout fused with the cost) against ``forward_pass`` + ``evaluate``;
 * ``geometry.polygon_distance`` (distances pruned on their squares) against the unpruned search.
 """
@@ -57,26 +56,6 @@ def test_speed_jacobians_vs_central_difference():
 def _spd(rng, scale):
     M = rng.normal(size=(4, 4)) * scale
     return M @ M.T + 1e-3 * np.eye(4)
-
-
-def test_kalman_update_identity_equals_general_update_with_H_identity():
-    rng = np.random.default_rng(9)
-    H = np.eye(4)
-    for _ in range(50):
-        Sp, R = _spd(rng, rng.uniform(0.01, 3.0)), _spd(rng, rng.uniform(0.01, 3.0))
-        out_g, K_g = np.empty((4, 4)), np.empty((4, 4))
-        scratch = tuple(np.empty((4, 4)) for _ in range(6))
-        ok_g = belief.kalman_update(Sp, H, R, out_g, K_g, scratch)
-        out_i, K_i, IKH, S, Sinv, tmp, krk = (np.empty((4, 4)) for _ in range(7))
-        ok_i = belief.kalman_update_identity(Sp, R, out_i, K_i, IKH, S, Sinv, tmp, krk)
-        assert ok_g and ok_i
-        assert np.array_equal(out_i, out_g) and np.array_equal(K_i, K_g)
-        assert np.array_equal(IKH, scratch[3])
-    # a singular innovation covariance is reported the same way
-    Z = np.zeros((4, 4))
-    assert not belief.kalman_update_identity(Z, Z, *(np.empty((4, 4)) for _ in range(7)))
-    assert not belief.kalman_update(Z, H, Z, np.empty((4, 4)), np.empty((4, 4)),
-                                    tuple(np.empty((4, 4)) for _ in range(6)))
 
 
 def _plan(rng, N=30, nc=3):

@@ -10,6 +10,8 @@ import time
 import numpy as np
 import pytest
 
+from cilqg import geometry
+
 from cilqg.reference import Path as RefPath
 from montecarlo import recorders
 from montecarlo.records import EpisodeResult, StepRecord
@@ -164,7 +166,7 @@ def test_mcap_reads_back(written, episode):
 
 def test_mcap_margin_polygon_and_ellipse(scenario):
     ob = scenario.obstacles[0]
-    ring = recorders.offset_polygon(ob.vertices, ob.margin)
+    ring = geometry.grown_polygon(ob.vertices, ob.margin)
     from cilqg.geometry import signed_distance
     d = [signed_distance(p, ob.vertices)[0] for p in ring]
     np.testing.assert_allclose(d, ob.margin, rtol=1e-9)
