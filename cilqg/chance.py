@@ -111,14 +111,6 @@ def chance_constraint(xbar, k, Sigma, dSigma_dv, z, poly_verts, poly_nv, poly_ma
                 dgamma_dv[i] = 0.5 * z * z * ds / gamma[i]
 
 
-@njit(cache=True)
-def retighten(Gx, Ex, tight, Sigma, z, gamma):
-    """``gamma[k, i]`` of the fixed linearizations ``Gx`` for a new covariance sequence ``Sigma``."""
-    for k in range(1, Gx.shape[0]):
-        for i in range(Gx.shape[1]):
-            gamma[k, i] = tightening(Gx[k, i], Sigma[k], Ex[k, i], z) if tight[k, i] else 0.0
-
-
 def control_chance_constraint(accel_bounds, curvature_bounds, sigma_w, z, wheelbase):
     """Algorithm 3 for the controls (ERRATA item 11): bounds on ``u = [a, delta]``.
 

@@ -55,8 +55,7 @@ def _lap(on, buf, prof, phase, t_start):
 
 
 @njit(cache=True)
-def ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi, belief, fset, iset,
-                    t, rho, work, prof, on, clk):
+def ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi, fset, iset, t, rho, work, prof, on, clk):
     """Inner loop of Algorithm 1: iLQR on the barrier-augmented cost with fixed constraint data.
 
     Stops when the relative cost decrease falls below ``tol_inner``, when no step is accepted even
@@ -154,6 +153,42 @@ def belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belie
 
 
 @njit(cache=True)
+def max_change(X, Xprev):
+    """``max |X - Xprev|`` over the plan: how far an outer iteration moved it."""
+    moved = 0.0
+    for k in range(X.shape[0]):
+        for a in range(NX):
+            moved = max(moved, abs(X[k, a] - Xprev[k, a]))
+    return moved
+
+
+@njit(cache=True)
+def back_off(x0, X, U, Xprev, Uprev, Utry, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons, fset,
+             prof, profile, clk):
+    """The new plan outgrew its own belief: blend its controls with the last feasible plan's,
+    ``U = U_prev + beta (U_new - U_prev)`` for ``beta = 1/2, 1/4, ...``, until the plan is strictly
+    feasible for its own belief (Algorithms 2 and 3 on it); else return to the last feasible plan.
+    Returns the plan's largest tightened constraint value."""
+    N = U.shape[0]
+    Utry[:] = U
+    beta, cmax = 0.5, np.inf
+    while cmax >= 0.0 and beta > 0.01:
+        for k in range(N):
+            for i in range(NU):
+                U[k, i] = Uprev[k, i] + beta * (Utry[k, i] - Uprev[k, i])
+        rollout(x0, U, fset[F_DT], fset[F_WHEELBASE], X)
+        cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
+                                      prof, profile, clk)
+        beta *= 0.5
+    if cmax >= 0.0:
+        U[:] = Uprev
+        X[:] = Xprev
+        cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
+                                      prof, profile, clk)
+    return cmax
+
+
+@njit(cache=True)
 def braking_sequence(x0, u_lo, u_hi, dt, wheelbase, U):
     """Decelerate within the (tightened) bound to a crawl, wheels straight: the feasibility fallback."""
     x, xn, w = x0.copy(), np.empty(NX), np.zeros(2)
@@ -211,26 +246,9 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
         backed_off = mode == BARRIER and was_feasible and cmax >= 0.0
         if backed_off:
             backoffs += 1
-            # the plan outgrew its own belief: back off towards the last feasible plan
-            Utry[:] = U
-            beta = 0.5
-            while cmax >= 0.0 and beta > 0.01:
-                for k in range(N):
-                    for i in range(NU):
-                        U[k, i] = Uprev[k, i] + beta * (Utry[k, i] - Uprev[k, i])
-                rollout(x0, U, fset[F_DT], fset[F_WHEELBASE], X)
-                cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
-                                              prof, profile, clk)
-                beta *= 0.5
-            if cmax >= 0.0:
-                U[:] = Uprev
-                X[:] = Xprev
-                cmax = belief_and_constraints(x0, X, U, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
-                                              prof, profile, clk)
-            moved = 0.0
-            for k in range(N + 1):
-                for a in range(NX):
-                    moved = max(moved, abs(X[k, a] - Xprev[k, a]))
+            cmax = back_off(x0, X, U, Xprev, Uprev, Utry, Sigma, dSv, z, obstacles, u_lo, u_hi, belief, cons,
+                            fset, prof, profile, clk)
+            moved = max_change(X, Xprev)
         feasible = cmax < 0.0
         if outer == 0 and feasible and mode == BARRIER:
             t = fset[F_T0_FEASIBLE]  # a strictly feasible warm start resumes the barrier schedule
@@ -253,15 +271,12 @@ def cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, o
         Xprev[:] = X
         Uprev[:] = U
         it, J, _, rho = ilqr_inner_loop(x0, X, U, A, B, W, ref, Qk, Rm, cons, u_lo, u_hi,     # inner loop
-                                        belief, fset, iset, t, rho, work, prof, profile, clk)
+                                        fset, iset, t, rho, work, prof, profile, clk)
         inner += it
         if not np.isfinite(J):
             status = STATUS_NUMERICAL
             break
-        moved = 0.0
-        for k in range(N + 1):
-            for a in range(NX):
-                moved = max(moved, abs(X[k, a] - Xprev[k, a]))
+        moved = max_change(X, Xprev)
     if status != STATUS_NUMERICAL and cmax >= 0.0:
         status = STATUS_INFEASIBLE
     stats[S_STATUS], stats[S_OUTER], stats[S_INNER] = status, outer, inner
