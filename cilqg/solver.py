@@ -310,24 +310,32 @@ def plan(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, obstacles, f
     """Algorithm 1 from the warm start, with the documented way out of an infeasible start.
 
     Algorithm 1 asks for a feasible initial control sequence, which closed-loop replanning cannot
-    promise.  (1) From an infeasible warm start the relaxed barrier pulls the plan inside.  (2) If
-    the result is still infeasible, Algorithm 1 runs again from a braking sequence, and the less
-    violating of the two plans is returned.  Either way the caller gets controls and a status.
+    promise.  (1) From an infeasible start the relaxed barrier pulls the plan inside.  (2) If the
+    result is still infeasible, Algorithm 1 runs again from zero controls (a cold start) and then,
+    if need be, from a braking sequence that starts less violating; the least violating plan is
+    returned.  Either way the caller gets controls and a status.
     """
     cilqg_algorithm(x0, Sigma0, U0, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset,
                     X, U, Sigma, stats, prof, profile)
-    if stats[S_STATUS] != STATUS_INFEASIBLE or iset[I_PENALTY] != BARRIER:
+    if iset[I_PENALTY] != BARRIER:
         return
-    Ub = np.empty_like(U)
-    braking_sequence(x0, u_lo, u_hi, fset[F_DT], fset[F_WHEELBASE], Ub)
-    if braking_violation(x0, Ub, Sigma0, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset) >= stats[S_CMAX]:
-        return  # braking is no better a start: keep the least-violating plan found
-    Xb, Sb, sb = np.empty_like(X), np.empty_like(Sigma), np.zeros(N_STATS)
-    cilqg_algorithm(x0, Sigma0, Ub, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset,
-                    Xb, Ub, Sb, sb, prof, profile)
-    sb[S_OUTER] += stats[S_OUTER]
-    sb[S_INNER] += stats[S_INNER]
-    if sb[S_CMAX] < stats[S_CMAX]:
-        X[:], U[:], Sigma[:], stats[:] = Xb, Ub, Sb, sb
-    else:
-        stats[S_OUTER], stats[S_INNER] = sb[S_OUTER], sb[S_INNER]
+    Ub, Xb, Sb, sb = np.empty_like(U), np.empty_like(X), np.empty_like(Sigma), np.zeros(N_STATS)
+    for attempt in range(2):
+        if stats[S_STATUS] != STATUS_INFEASIBLE:
+            return
+        if attempt == 0:
+            Ub[:] = 0.0                                         # a cold start
+        else:
+            braking_sequence(x0, u_lo, u_hi, fset[F_DT], fset[F_WHEELBASE], Ub)
+            if braking_violation(x0, Ub, Sigma0, sigma_w, sigma_v, u_lo, u_hi, obstacles, fset, iset) >= stats[S_CMAX]:
+                return  # braking is no better a start: keep the least-violating plan found
+        f_cold = fset.copy()
+        f_cold[F_T0_FEASIBLE] = fset[F_T0]                     # the cold barrier schedule
+        cilqg_algorithm(x0, Sigma0, Ub, ref, Qk, Rm, sigma_w, sigma_v, u_lo, u_hi, obstacles, f_cold, iset,
+                        Xb, Ub, Sb, sb, prof, profile)
+        sb[S_OUTER] += stats[S_OUTER]
+        sb[S_INNER] += stats[S_INNER]
+        if sb[S_CMAX] < stats[S_CMAX]:
+            X[:], U[:], Sigma[:], stats[:] = Xb, Ub, Sb, sb
+        else:
+            stats[S_OUTER], stats[S_INNER] = sb[S_OUTER], sb[S_INNER]

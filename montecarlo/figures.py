@@ -46,6 +46,7 @@ leaves no half-written PNG.
 """
 import json
 import os
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -332,15 +333,15 @@ def _constraint_series(solved, methods, covs=None):
 
 
 # ============================================================================ saving
-def _save_figure(fig, path):
-    """Save ``fig`` as PNG to ``path`` via a temporary file in the same folder and a rename."""
-    path = os.fspath(path)
+@contextmanager
+def _atomic(path, mode):
+    """Write ``path`` under a temporary name in the same folder; rename only when complete."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
     try:
-        with open(tmp, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=DPI)
+        with open(tmp, mode) as fh:
+            yield fh
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -348,21 +349,16 @@ def _save_figure(fig, path):
         except FileNotFoundError:
             pass
         raise
+
+
+def _save_figure(fig, path):
+    with _atomic(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=DPI)
 
 
 def _save_text(text, path):
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with _atomic(path, "w") as fh:
+        fh.write(text)
 
 
 # ============================================================================ plot_plan

@@ -233,6 +233,129 @@ def test_rrd_reads_back(written, episode):
     assert [r[2][0] for r in rows["/metrics/speed"]] == [s.true_state[2] for s in episode.steps]
 
 
+# --------------------------------------------------------------------------- column path (`record_episode`)
+def raw_mcap(path):
+    """``[(topic, log_time, publish_time, sequence, data)]`` in log-time order."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(ch.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                for _, ch, m in make_reader(f).iter_messages(log_time_order=True)]
+
+
+def rrd_rows(path):
+    """``{(entity, column, step): value}`` of the temporal rows (``sim_time`` in integer ns)."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        steps = rb.column("step").to_pylist()
+        for name in rb.schema.names:
+            if name == "step" or name.startswith("rerun.") or (":" not in name and name != "sim_time"):
+                continue
+            col = rb.column(name)
+            vals = col.cast(pa.int64()).to_pylist() if name == "sim_time" else col.to_pylist()
+            for k, v in zip(steps, vals):
+                if v is not None:
+                    out[(chunk.entity_path, name, k)] = v
+    return out
+
+
+def stream_recorders(tmp_path, scenario, episode):
+    """Both formats written step by step (the streaming path)."""
+    out = {}
+    for fmt, cls in (("mcap", McapRecorder), ("rrd", RerunRecorder)):
+        kw = {"view_points": recorders.episode_view_points(episode)} if fmt == "rrd" else {}
+        with cls(tmp_path / f"stream.{fmt}", scenario, episode.method, episode.index, SEED,
+                 state_names=list(episode.state_names), **kw) as rec:
+            for s in episode.steps:
+                rec.step(s)
+        out[fmt] = rec.path
+    return out
+
+
+def test_scene_messages_are_canonical_protobuf(written, tmp_path, scenario, episode):
+    """The hand-encoded /scene messages are what ``SerializeToString(deterministic=True)`` gives."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    for path in (written[1]["mcap"], stream_recorders(tmp_path, scenario, episode)["mcap"]):
+        scenes = [m[4] for m in raw_mcap(path) if m[0] == "/scene"]
+        assert len(scenes) == N_STEPS
+        for data in scenes:
+            assert SceneUpdate.FromString(data).SerializeToString(deterministic=True) == data
+    # points with zero coordinates (proto3 leaves them out) and -0.0 (kept)
+    xyz = np.array([[0.0, 1.0, 0.0], [-0.0, 0.0, 2.5], [1.0, 2.0, 3.0], [0.0, 0.0, 0.0]])
+    data, off = recorders._encode_points(xyz, np.full(len(xyz), recorders._fox().line_points_key, np.uint8))
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    ref = LinePrimitive(points=[Point3(x=p[0], y=p[1], z=p[2]) for p in xyz]).SerializeToString(deterministic=True)
+    assert data == ref and off[-1] == len(ref)
+
+
+def test_episode_path_matches_streaming_path(written, tmp_path, scenario, episode):
+    """`record_episode` (column-wise) writes what the per-step recorders write."""
+    streamed = stream_recorders(tmp_path, scenario, episode)
+    assert raw_mcap(written[1]["mcap"]) == raw_mcap(streamed["mcap"])
+    cols, rows = rrd_rows(written[1]["rrd"]), rrd_rows(streamed["rrd"])
+    assert len(rows) > 20 * N_STEPS
+    for key, v in rows.items():
+        assert cols.get(key) == v, key
+    # the only extra: the collision label is cleared again on the rows without a collision
+    extra = {k: v for k, v in cols.items() if k not in rows}
+    assert extra and all(k[:2] == ("/world/ego/true", "LineStrips2D:labels") and v == [] for k, v in extra.items())
+
+
+def test_rrd_episode_rows_match_records(written, scenario, episode):
+    """One row per step and entity, holding the step's values."""
+    rows = rrd_rows(written[1]["rrd"])
+    ents = {k[0] for k in rows}
+    per_step = ("/world/ego/true", "/world/ego/trail", "/world/ego/estimate", "/world/ego/estimate/ellipse",
+                "/world/plan", "/world/plan/ellipses", "/world/moving/0", "/world/moving/0/prediction",
+                "/world/moving/0/ellipses", "/metrics/speed", "/metrics/nees", "/state/cov", "/planner/status")
+    assert set(per_step) <= ents
+    for ent in ents:
+        assert sorted(k[2] for k in rows if k[0] == ent and k[1] == "sim_time") == list(range(N_STEPS)), ent
+    n_ell = len(recorders._ellipse_indices(scenario.horizon + 1, 4))
+    for s in episode.steps:
+        k = s.k
+        for ent in ents:
+            assert rows[(ent, "sim_time", k)] == round(s.t * 1e9), (ent, k)
+        (box,) = rows[("/world/ego/true", "LineStrips2D:strips", k)]
+        want = recorders.closed(geometry.oriented_box(s.true_state[0], s.true_state[1], s.true_state[3],
+                                                      scenario.vehicle_length, scenario.vehicle_width))
+        np.testing.assert_allclose(box, want, rtol=1e-6, atol=1e-5)
+        rgb = recorders.COLLISION_RGB if s.collision else recorders.EGO_TRUE_RGB
+        assert rows[("/world/ego/true", "LineStrips2D:colors", k)] == [int.from_bytes(bytes(rgb) + b"\xff", "big")]
+        (plan,) = rows[("/world/plan", "LineStrips2D:strips", k)]
+        np.testing.assert_array_equal(plan, s.plan_states[:, :2].astype(np.float32))
+        ellipses = rows[("/world/plan/ellipses", "LineStrips2D:strips", k)]
+        assert len(ellipses) == n_ell and all(len(e) == 25 for e in ellipses)
+        (trail,) = rows[("/world/ego/trail", "LineStrips2D:strips", k)]
+        np.testing.assert_array_equal(trail, [x.true_state[:2].astype(np.float32) for x in episode.steps[:k + 1]])
+        assert rows[("/metrics/nees", "Scalars:scalars", k)] == [s.nees]
+        np.testing.assert_array_equal(rows[("/state/cov", "Scalars:scalars", k)], s.cov.ravel())
+        (text,) = rows[("/planner/status", "TextLog:text", k)]
+        assert text == (f"{s.status} outer={s.outer_iterations} inner={s.inner_iterations} "
+                        f"fallback={s.fallback}")
+
+
+def test_record_episode_reuses_geometry_only_for_the_same_records(tmp_path, scenario):
+    """The frames kept for the second format are not used once a record changed."""
+    ep = make_episode(scenario, steps=4)
+    record_episode(tmp_path / "a", scenario, ep, formats=("mcap",))
+    ep.steps[2].plan_states = ep.steps[2].plan_states + np.array([0.0, 1.0, 0.0, 0.0])
+    b = record_episode(tmp_path / "b", scenario, ep, formats=("mcap",))["mcap"]
+    fresh = make_episode(scenario, steps=4)
+    fresh.steps[2].plan_states = ep.steps[2].plan_states
+    recorders._SCENES.clear()
+    c = record_episode(tmp_path / "c", scenario, fresh, formats=("mcap",))["mcap"]
+    assert b.read_bytes() == c.read_bytes()
+
+
 # --------------------------------------------------------------------------- atomicity
 @pytest.mark.parametrize("cls", [McapRecorder, RerunRecorder])
 def test_abort_leaves_nothing(tmp_path, scenario, episode, cls):
