@@ -298,8 +298,8 @@ class _AtomicFile:
     def commit(self):
         if not self.part.exists():
             raise RuntimeError(f"recording {self.part} was not written")
-        with open(self.part, "rb") as fh:
-            os.fsync(fh.fileno())
+        # the rename is atomic: a killed process leaves the .part, never a half-written final file.
+        # (No fsync: durability across an operating-system crash is not promised; it cost ~4 ms a file.)
         os.replace(self.part, self.path)
 
     def discard(self):
@@ -697,7 +697,9 @@ class McapRecorder(_RecorderBase):
     any message can be shown on its own.
     """
 
-    compression = "zstd"   # of the chunks: "zstd", "lz4" or "none"
+    # chunk compression ("lz4", "zstd" or "none"): the geometry is mostly incompressible floats; zstd
+    # makes a 40-step episode ~20 % smaller than lz4 but takes ~2.5x as long
+    compression = "lz4"
 
     def __init__(self, path, scenario, method, index, seed_info=None, state_names=None, stream=True):
         super().__init__(path, scenario, method, index, seed_info, state_names, stream)
