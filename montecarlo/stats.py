@@ -87,8 +87,10 @@ def verdict(counts, n, target, confidence=0.95):
     Over the ``m`` pairs with ``n > 0`` (pairs without trials are not tested), per-pair confidence
     ``c = confidence**(1/m)``; one-sided CP bounds ``U`` (side="upper") and ``L`` (side="lower")
     at ``c``.  "holds" if all ``U <= target``; "violated" if some ``L > target``; else
-    "inconclusive" (also when ``m = 0``).  ``worst`` is the index of the largest observed rate
-    (ties: largest ``U``); ``episodes_to_settle`` (only when inconclusive) is the smallest common
+    "inconclusive" (also when ``m = 0``).  ``worst`` is the pair with the strongest evidence of
+    violation, the largest ``L`` (ties: the larger observed rate) -- not simply the largest observed
+    rate, which a pair with a handful of trials (a step few episodes reach) would win by chance;
+    ``episodes_to_settle`` (only when inconclusive) is the smallest common
     per-pair ``n'`` at which the worst rate ``r``, counts ``round(r*n')``, would decide.
     """
     counts = np.asarray(counts, float)
@@ -104,7 +106,7 @@ def verdict(counts, n, target, confidence=0.95):
     rate = k / nn
     upper = clopper_pearson(k, nn, c, "upper")[1]
     lower = clopper_pearson(k, nn, c, "lower")[0]
-    j = np.lexsort((upper, rate))[-1]          # primary key: rate, tie-break: upper
+    j = np.lexsort((rate, lower))[-1]          # primary key: lower bound, tie-break: rate
     worst = tuple(int(a[j]) for a in np.nonzero(tested))
     if np.all(upper <= target):
         out["verdict"] = "holds"

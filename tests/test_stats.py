@@ -118,8 +118,11 @@ def test_verdict_untested_pairs_and_ties():
     n = np.array([200, 100, 0, 300])
     v = verdict(counts, n, 0.05)
     assert v["pairs"] == 3
-    assert v["worst"] == (1,)                # same rate 1 %: fewer trials -> larger U
+    assert v["worst"] == (0,)                # same rate 1 %: more trials -> stronger evidence (larger L)
     assert verdict(np.zeros(3), np.zeros(3), 0.05)["verdict"] == "inconclusive"
+    # a step that few episodes reach does not become the worst pair by a chance high rate
+    v = verdict(np.array([1, 31]), np.array([10, 1000]), 0.02)
+    assert v["worst"] == (1,) and v["worst_rate"] == pytest.approx(0.031) and v["verdict"] == "violated"
 
 
 def _scaled_verdict(rates, n_new, target):
