@@ -45,16 +45,6 @@ def sandwich_noise(W, S, out, tmp):
 
 
 @njit(cache=True, inline='always')
-def quad_form(g, S):
-    """``g^T S g`` for ``g (4,)``, ``S (4, 4)``."""
-    s = 0.0
-    for i in range(NX):
-        for j in range(NX):
-            s += g[i] * S[i, j] * g[j]
-    return s
-
-
-@njit(cache=True, inline='always')
 def symmetrize(S):
     for i in range(NX):
         for j in range(i + 1, NX):

@@ -144,10 +144,6 @@ class Plan:
     final_backoff: bool = False  # the returned plan is such a back-off (not the last inner loop's output)
     profile: dict = None      # phase -> seconds, when solved with profile=True
 
-    @property
-    def ok(self):
-        return self.status in ("converged", "max_iterations")
-
 
 def shift(controls):
     """Warm start for the next receding-horizon step: drop ``u_0``, repeat the last control."""

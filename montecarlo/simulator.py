@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cilqg.geometry import oriented_box, polygon_signed_distance, polygons_overlap
-from cilqg.model import NX, curvature, measure, step
+from cilqg.model import curvature, measure, step
 
 STREAMS = ("initial", "actuator", "sensor", "obstacle")
 

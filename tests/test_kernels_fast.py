@@ -8,7 +8,7 @@
 import numpy as np
 import pytest
 
-from cilqg import belief, ilqr, model
+from cilqg import ilqr, model
 from cilqg.barrier import BARRIER, SOFT
 from cilqg.geometry import oriented_box, polygon_distance
 

@@ -457,7 +457,7 @@ def test_tightened_linear_constraint_holds_with_probability_p():
     # the polygon constraint is convex outside the box: its linearization is conservative, so the
     # nonlinear chance constraint holds with at least probability p at the tightened boundary
     z, p = norm.ppf(0.98), 0.98
-    verts, nv = np.array([[25.0, -6.0], [31.0, -6.0], [31.0, -0.8], [25.0, -0.8]]), 4
+    verts = np.array([[25.0, -6.0], [31.0, -6.0], [31.0, -0.8], [25.0, -0.8]])
     Sigma = np.diag([0.3, 0.3, 0.01, 0.01])
     for corner_dir in ([1.0, 1.0], [0.0, 1.0]):
         d = np.asarray(corner_dir) / np.linalg.norm(corner_dir)

@@ -16,7 +16,7 @@ from montecarlo import cli
 from montecarlo.campaign import run_campaign
 from montecarlo.profiling import PHASES, profile
 from montecarlo.store import Store
-from scenarios.loader import BUILTIN_DIR, load, loads
+from scenarios.loader import BUILTIN_DIR, load
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,6 @@
 """`cilqg report`: built from the campaign store alone, numbers equal to `stats.summarize`, atomic."""
 import re
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
