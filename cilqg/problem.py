@@ -210,6 +210,15 @@ def control_bounds(problem, method):
 _NO_START = np.zeros((0, NU))  # `solver.plan` without a second warm start
 
 
+def cold_starts(problem, method, u_lo, u_hi, detour=True):
+    """The cold starts of ``problem`` as `solve` runs them, ``(U0, U1, warm)`` each: zero controls, then
+    (``detour``) the detours around any static obstacle the zero-control rollout runs into (`guess.detours`)."""
+    N = problem.horizon
+    z = problem.z if method.tighten else 0.0
+    found = detours(problem, u_lo, u_hi, z, method.covariance) if detour else []
+    return [(U, _NO_START, False) for U in [np.zeros((N, NU))] + found]
+
+
 def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=None, detour=True):
     """Plan from ``problem``'s initial belief with ``method``; never raises on a hard instance.
 
@@ -221,6 +230,9 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     a static obstacle's margin also tries the detours around it (``detour``, `guess.detours`, notes
     N26) and keeps the best plan: one that does not stop in front of an obstacle, converged,
     feasible, then of least tracking cost; its iterations and time are those of all the starts.
+    A warm start that ends at ``max_iterations`` is compared in the same way with the cold starts
+    (notes N29): a shifted plan can sit in a slow basin (a crawl after a braking fallback) that the
+    outer loop leaves only a little per iteration.
     The returned plan always holds controls; its ``status`` says whether the solver converged and
     ``blocked_by`` whether it stopped in front of an obstacle.
     """
@@ -235,22 +247,26 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     if warm_start is not None and warm_states is not None:
         U1 = track(x0, np.ascontiguousarray(warm_states, float), U0, u_lo, u_hi, float(problem.dt),
                    float(problem.wheelbase), np.empty((N + 1, NX)), np.empty((N, NU)))[1]
-    args = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
-            np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi,
-            kernel_settings(problem, m, warm=warm_start is not None))
-    starts = [(U0, U1)]
-    if warm_start is None and detour:
-        z = problem.z if m.tighten else 0.0
-        starts += [(U, _NO_START) for U in detours(problem, u_lo, u_hi, z, m.covariance)]
-    best, outer, inner = None, 0, 0
-    for U_start, U_alt in starts:
+    common = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
+              np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
+    warm = warm_start is not None
+    settings = {w: kernel_settings(problem, m, warm=w) for w in {warm, False}}
+    starts = [(U0, U1, warm)]
+    if not warm and detour:
+        starts += cold_starts(problem, m, u_lo, u_hi)[1:]
+    best, outer, inner, i = None, 0, 0, 0
+    while i < len(starts):
+        U_start, U_alt, from_warm = starts[i]
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
-        r = _k.run_plan(x0, U_start, U_alt, *args, X, U, Sigma, timer)
+        r = _k.run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer)
         outer, inner = outer + r.outer_iterations, inner + r.inner_iterations
+        if i == 0 and warm and r.status == _k.STATUS_MAX_ITER:
+            starts += cold_starts(problem, m, u_lo, u_hi, detour)  # a warm start in a slow basin (notes N29)
         blocked = blocking_obstacle(problem, X) if len(starts) > 1 else None
         key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0, r.cost)
         if best is None or key < best[0]:
             best = (key, r, X, U, Sigma, blocked)
+        i += 1
     _, r, X, U, Sigma, blocked = best
     solve_ms = 1e3 * (time.perf_counter() - t0)
     if len(starts) == 1:  # a report on the plan, not part of the solve

@@ -213,3 +213,70 @@ def test_closed_loop_cilqg_does_not_stop_in_the_gap(index):
     last = result.steps[-1].true_state
     assert result.status == "ok"
     assert last[0] >= 40.0 and last[2] > 3.0   # past the stop distance, at speed
+
+
+def _closed_loop_problems(name, method, index, steps):
+    """The replanning problems of episode ``index`` (seed 0) of ``name`` with their warm starts,
+    ``(problem, warm_start, warm_states)`` per step, driven by `solve` as `montecarlo.loop.episode` is."""
+    from cilqg.problem import shift, shift_states
+    from montecarlo.loop import simulator as sim
+    from montecarlo.loop.estimator import BicycleEKF
+    scenario = load(name)
+    streams = sim.episode_streams(0, index)
+    world, ekf = sim.initial_world(scenario, streams), BicycleEKF(scenario)
+    plan = None
+    for _ in range(steps):
+        problem = scenario.problem(ekf.mean, ekf.P, world.t, sim.observe_obstacles(scenario, world, streams))
+        start = (None, None) if plan is None else (shift(plan.controls), shift_states(plan.states, problem.dt))
+        yield problem, start[0], start[1]
+        plan = solve(problem, method, warm_start=start[0], warm_states=start[1])
+        world, _ = sim.advance(scenario, world, plan.controls[0].copy(), streams)
+        ekf.step(plan.controls[0].copy(), sim.sense(scenario, world, streams))
+
+
+@pytest.mark.parametrize("method", ["cilqg", "cilqg-cl"])
+def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_starts(method):
+    """Notes N29: in closed loop a shifted plan can sit in a slow basin (a crawl through the gap) that
+    Algorithm 1 leaves only a little per outer iteration, so it ends at max_iterations far above
+    what a cold start reaches.  `solve` then also runs the cold starts and keeps the better plan."""
+    from cilqg import solver as K
+    from cilqg.problem import get_method, kernel_settings
+    m = get_method(method)
+    found = 0
+    for problem, U0, X0 in _closed_loop_problems("two-static", method, 0, 40):
+        if U0 is None:
+            continue
+        from cilqg.problem import control_bounds, kernel_belief
+        from cilqg.guess import track
+        N = problem.horizon
+        u_lo, u_hi = control_bounds(problem, m)
+        U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, np.empty((N + 1, 4)),
+                   np.empty((N, 2)))[1]
+        X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
+        alone = K.run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, kernel_belief(problem),
+                           problem.obstacle_arrays(), u_lo, u_hi, kernel_settings(problem, m, warm=True), X, U, S,
+                           K.timer(False))
+        if alone.status != K.STATUS_MAX_ITER:
+            continue
+        found += 1
+        plan = solve(problem, method, warm_start=U0, warm_states=X0)
+        cold = solve(problem, method)
+        assert plan.starts >= 2 and plan.outer_iterations > alone.outer_iterations
+        assert plan.cost <= alone.cost
+        if cold.status == "converged" and cold.max_constraint < 0.0 and not cold.blocked:
+            assert plan.status == "converged" and plan.cost <= cold.cost + 1e-9
+    assert found >= 1  # the closed loop of this episode does run into such a replan
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", [1825, 5221, 7139, 7462])
+def test_closed_loop_cilqg_cl_does_not_stall_inside_a_margin(index):
+    """Two-static episodes (seed 0) in which CILQG-CL, warm starting from crawl plans, stopped inside
+    obstacle1's margin and violated it until the episode ended (notes N29): with the cold starts
+    compared each one passes the gap without a violation."""
+    from montecarlo.loop.episode import run_episode
+    scenario = load("two-static")
+    result = run_episode(scenario, "cilqg-cl", index, 0, keep_plans=False)
+    assert result.status == "ok"
+    assert len(result.steps) < scenario.episode_steps  # it reached the stop distance
+    assert max(float(np.max(s.state_margins[:-1])) for s in result.steps) <= 0.0
