@@ -78,6 +78,7 @@ def _cells(s):
         nees_txt,
         " / ".join(_num(sm[k], ".1f") for k in ("mean", "p95", "max")),
         _replans(s.get("replans")),
+        "-" if s.get("replans_blocked") is None else f"{100.0 * s['replans_blocked']:.1f} %",
         _progress(s.get("progress")),
         "no verdict" if verdict is None else verdict.upper() if verdict == "violated" else verdict,
         f"~{settle}" if verdict == "inconclusive" and settle else "-",
@@ -136,7 +137,7 @@ def _stopping(st, interval=None):
 
 _ROW_LABELS = ("episodes", "failed", "max step violation rate", "  worst step / constraint", "episode violation [95%]",
                "collision rate", "control violation rate", "NEES mean [95% band]", "solve ms mean / p95 / max",
-               "replans conv / infeas / maxit / fallback", "reached stop distance / mean time", "verdict",
+               "replans conv / infeas / maxit / fallback", "  plan stops before an obstacle", "reached stop distance / mean time", "verdict",
                "  episodes to settle", "  pairs left out: too few trials", "  stopping rule")
 #: More rows when a method was importance-sampled (``--estimator is``).
 _IS_ROW_LABELS = ("IS worst pair failure ESS / ESS", "IS worst pair relative SE", "IS any-violation failure ESS / ESS",

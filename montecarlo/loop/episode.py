@@ -93,6 +93,7 @@ def _run(scenario, streams, method, result, on_step, keep_plans):
             control_margins=sim.control_margins(scenario, applied),
             collision=sim.collision(scenario, world, margins, positions),
             nees=nees(world.x, ekf.mean, ekf.P), fallback=fallback,
+            blocked_by="" if fallback else plan.blocked_by,
         )
         if keep_plans and plan is not None:
             rec.plan_states, rec.plan_cov = plan.states, plan.cov

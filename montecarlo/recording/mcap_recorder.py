@@ -71,7 +71,8 @@ JSON_SCHEMAS = {
     "/planner": _schema("cilqg.Planner", {
         "k": {"type": "integer"}, "t": _NUM, "status": {"type": "string"}, "solve_ms": _NUM,
         "outer_iterations": {"type": "integer"}, "inner_iterations": {"type": "integer"},
-        "fallback": {"type": "boolean"}, "nees": _NUM, "collision": {"type": "boolean"}}),
+        "fallback": {"type": "boolean"}, "nees": _NUM, "collision": {"type": "boolean"},
+        "blocked_by": {"type": "string"}}),
 }
 
 
@@ -226,7 +227,8 @@ class McapRecorder(RecorderBase):
         self._write_json("/planner", {
             **head, "status": str(rec.status), "solve_ms": _finite_or_none(rec.solve_ms),
             "outer_iterations": int(rec.outer_iterations), "inner_iterations": int(rec.inner_iterations),
-            "fallback": bool(rec.fallback), "nees": _finite_or_none(rec.nees), "collision": bool(rec.collision)},
+            "fallback": bool(rec.fallback), "nees": _finite_or_none(rec.nees), "collision": bool(rec.collision),
+            "blocked_by": str(getattr(rec, "blocked_by", "") or "")},
             t_ns, seq)
 
     def _step(self, rec):

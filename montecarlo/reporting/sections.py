@@ -299,13 +299,16 @@ def section_iterations(doc, data, rel):
         else:
             rows.append((f"`{md.name}`", 0) + ("—",) * 7)
         st = md.a["status"][sel]
+        stopped = md.a["blocked_by"][sel] != "" if "blocked_by" in md.a else np.zeros(st.shape, bool)
         statuses.append([f"`{md.name}`"] + [f"{int(np.sum(st == v))} ({np.mean(st == v):.1%})" if st.size else "—"
-                                            for v in names])
+                                            for v in names]
+                        + [f"{int(stopped.sum())} ({stopped.mean():.1%})" if st.size else "—"])
     doc.table(("method", "replans", "inner mean", "inner p50", "inner p95", "inner max", "outer mean", "outer p50",
                "outer max"), rows)
     doc.p("Planner status of the replans (`fallback`: the plan was not finite or the planner raised, and the "
-          "previous plan shifted by one step was applied):")
-    doc.table(["method"] + [f"`{v}`" for v in names], statuses)
+          "previous plan shifted by one step was applied), and the replans whose plan stops in front of an "
+          "obstacle the reference passes within the horizon, whatever their status (`Plan.blocked_by`):")
+    doc.table(["method"] + [f"`{v}`" for v in names] + ["stops before an obstacle"], statuses)
 
 
 def section_calibration(doc, data, cals, p, rel):

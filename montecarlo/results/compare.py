@@ -4,7 +4,8 @@ Per (scenario, method) row, from the store alone (the scenario is rebuilt from i
 
 * the verdict's worst pair, its family-wise one-sided bounds ``[L, U]`` (`stats.verdict`), the
   verdict and the pairs left out for too few trials;
-* the episode-violation rate and the share of infeasible replans (`stats.replan_mix`);
+* the episode-violation rate and the share of infeasible replans (`stats.replan_mix`), and in the
+  JSON (``blocked_replans``) the share of replans whose plan stopped in front of an obstacle;
 * ``passed``: the share of episodes whose vehicle got past every static obstacle (its progress
   along the reference beyond the far end of the obstacle's margin), None without static obstacles;
 * the time to the stop distance, its median over all episodes with the ones that never reached it
@@ -96,6 +97,7 @@ def _row(store, method, scenario, meta):
         "pairs": vd["pairs"], "episode_violation": s["episode_violation"]["rate"],
         "infeasible_replans": (s.get("replans") or {}).get("infeasible"),
         "max_iterations_replans": (s.get("replans") or {}).get("max_iterations"),
+        "blocked_replans": s.get("replans_blocked"),
         "passed": None if passed is None else float(passed.mean()),
         "reached_stop": s["progress"]["reached_stop"],
         "time_to_stop_median_s": float(np.median(t_stop)) if len(t_stop) else None,

@@ -225,12 +225,14 @@ def _per_step(counts, trials, nees, valid, confidence):
 
 
 def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, solve_ms, p,
-              state_names=None, confidence=0.95, status=None):
+              state_names=None, confidence=0.95, status=None, blocked_by=None):
     """One method's campaign summary (see the module docstring).  Failed episodes
     (``episodes_ok = False``) are dropped before anything else; a pair ``(k, i)`` has
     ``trials[k] = #episodes reaching step k`` and ``counts[k, i] = #those violating i at k``;
     the verdict tests ``counts/trials`` against ``target = 1 - p`` with family-wise ``confidence``.
-    ``status`` (the per-step planner statuses, optional) adds ``replans``, their `replan_mix`.
+    ``status`` (the per-step planner statuses, optional) adds ``replans``, their `replan_mix`;
+    ``blocked_by`` (per step, the obstacle the plan stopped in front of or ``""``) adds
+    ``replans_blocked``, the share of those replans whose plan stopped in front of an obstacle.
     """
     ok = np.asarray(episodes_ok, bool)
     valid = np.asarray(valid, bool)[ok]
@@ -240,6 +242,10 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
     nees = np.asarray(nees, float)[ok]
     solve_ms = np.asarray(solve_ms, float)[ok]
     replans = {} if status is None else {"replans": replan_mix(np.asarray(status, dtype=object)[ok], valid)}
+    if status is not None and blocked_by is not None:
+        replanned = valid & (np.asarray(status, dtype=object)[ok] != "")
+        replans["replans_blocked"] = _fraction(int((replanned & (np.asarray(blocked_by, dtype=object)[ok] != "")).sum()),
+                                               int(replanned.sum()))
     E, K, C = sv.shape
     names = list(state_names) if state_names is not None else [str(i) for i in range(C)]
 
@@ -303,7 +309,8 @@ def label_crude(summary):
 
 
 #: The keys of `montecarlo.results.store.Store.arrays` that are the array arguments of `summarize`.
-SUMMARIZE_KEYS = ("episodes_ok", "state_viol", "valid", "control_viol", "collision", "nees", "solve_ms", "status")
+SUMMARIZE_KEYS = ("episodes_ok", "state_viol", "valid", "control_viol", "collision", "nees", "solve_ms", "status",
+                  "blocked_by")
 
 
 def method_summary(store, method, p=None, state_names=None, confidence=0.95, scenario=None):

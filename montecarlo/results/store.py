@@ -7,7 +7,7 @@ Layout (``DIR/campaign.sqlite``, `STORE_FILENAME`; WAL journal, ``synchronous=NO
              any_control_violation, elapsed_s, mcap, rrd)          PRIMARY KEY(method, idx)
     steps(method, idx, k, t, true_state, estimate, cov, control, applied, state_margins,
           control_margins, pred_mean, pred_cov, status, solve_ms, outer_iterations,
-          inner_iterations, collision, nees, fallback)             PRIMARY KEY(method, idx, k)
+          inner_iterations, collision, nees, fallback, blocked_by)  PRIMARY KEY(method, idx, k)
     weights(method, idx, log_weight, component)                   PRIMARY KEY(method, idx)
 
 * One transaction per episode (`Store.write_episode`): its episode row and all its step rows are
@@ -22,7 +22,10 @@ Layout (``DIR/campaign.sqlite``, `STORE_FILENAME`; WAL journal, ``synchronous=NO
   belief at step ``k - 1``, so ``pred_mean``/``pred_cov`` predict the same row's ``true_state[:2]``
   (calibration: predicted vs empirical spread).
 * ``status`` of an episode is ``"ok"`` or ``"error"`` (then ``error`` holds the traceback and the
-  step rows hold the steps it completed); of a step, the planner's status or ``"fallback"``.
+  step rows hold the steps it completed); of a step, the planner's status or ``"fallback"``, and
+  ``blocked_by`` the obstacle (``obstacle<i>``) its plan stops in front of, ``""`` if none
+  (`cilqg.problem.Plan.blocked_by`).  A store made before that column gets it (NULL, read as
+  ``""``) when opened for writing.
 * ``mcap``/``rrd`` are NULL unless the episode was recorded; then they hold the file's path
   relative to the run directory (set only once the file exists).
 * A NaN REAL (``solve_ms`` without a plan, ``nees``) is stored as NULL and read back as NaN.
@@ -71,14 +74,14 @@ CREATE TABLE IF NOT EXISTS steps (
     method TEXT, idx INTEGER, k INTEGER, t REAL, true_state BLOB, estimate BLOB, cov BLOB, control BLOB,
     applied BLOB, state_margins BLOB, control_margins BLOB, pred_mean BLOB, pred_cov BLOB, status TEXT,
     solve_ms REAL, outer_iterations INTEGER, inner_iterations INTEGER, collision INTEGER, nees REAL,
-    fallback INTEGER, PRIMARY KEY (method, idx, k));
+    fallback INTEGER, blocked_by TEXT, PRIMARY KEY (method, idx, k));
 """ + _WEIGHTS_SCHEMA
 
 _EPISODE_COLS = ("method", "idx", "status", "error", "steps", "any_violation", "any_collision",
                  "any_control_violation", "elapsed_s", "mcap", "rrd")
 _STEP_COLS = ("method", "idx", "k", "t", "true_state", "estimate", "cov", "control", "applied", "state_margins",
               "control_margins", "pred_mean", "pred_cov", "status", "solve_ms", "outer_iterations",
-              "inner_iterations", "collision", "nees", "fallback")
+              "inner_iterations", "collision", "nees", "fallback", "blocked_by")
 _NAN2 = np.full(2, np.nan)
 _NAN22 = np.full((2, 2), np.nan)
 
@@ -125,7 +128,8 @@ def step_row(method, index, rec):
     return (method, int(index), int(rec.k), float(rec.t), _blob(rec.true_state), _blob(rec.estimate), _blob(rec.cov),
             _blob(rec.control), _blob(rec.applied), _blob(rec.state_margins), _blob(rec.control_margins),
             _blob(pm), _blob(pc), str(rec.status), _real(rec.solve_ms), int(rec.outer_iterations),
-            int(rec.inner_iterations), int(bool(rec.collision)), _real(rec.nees), int(bool(rec.fallback)))
+            int(rec.inner_iterations), int(bool(rec.collision)), _real(rec.nees), int(bool(rec.fallback)),
+            str(getattr(rec, "blocked_by", "") or ""))
 
 
 def _stack(blobs, width):
@@ -181,6 +185,11 @@ class Store:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(_SCHEMA if create else _WEIGHTS_SCHEMA)
+        if "blocked_by" not in self._step_columns():  # a store made before the column
+            self._db.execute("ALTER TABLE steps ADD COLUMN blocked_by TEXT")
+
+    def _step_columns(self):
+        return {r[1] for r in self._db.execute("PRAGMA table_info(steps)")}
 
     # ------------------------------------------------------------------ lifecycle
     def close(self):
@@ -303,7 +312,8 @@ class Store:
 
     def step_rows(self, method=None):
         """Raw step rows as dicts (BLOBs as bytes), ordered by method, index and step."""
-        sql = f"SELECT {', '.join(_STEP_COLS)} FROM steps"
+        cols = [c if c in self._step_columns() else f"'' AS {c}" for c in _STEP_COLS]
+        sql = f"SELECT {', '.join(cols)} FROM steps"
         cur = (self._db.execute(sql + " WHERE method = ? ORDER BY idx, k", (str(method),)) if method is not None
                else self._db.execute(sql + " ORDER BY method, idx, k"))
         return [dict(zip(_STEP_COLS, r)) for r in cur]
@@ -320,7 +330,8 @@ class Store:
         * for other readers: ``state_margins (E, K, C)`` (the true margins, > 0 violated),
           ``t (E, K)``, ``true_state (E, K, 4)``, ``control (E, K, 2)`` (commanded), ``pred_mean (E, K, 2)``,
           ``pred_cov (E, K, 2, 2)``, ``inner_iterations``/``outer_iterations (E, K)`` int,
-          ``status (E, K)`` str (``""`` where not valid), ``index (E,)`` int.
+          ``status (E, K)`` str (``""`` where not valid), ``blocked_by (E, K)`` str (``""`` where the
+          plan passes, or not valid), ``index (E,)`` int.
 
         Entries where ``valid`` is False are False/0/NaN/"".  ``C`` comes from the stored
         margins, else from the run's ``state_names``.
@@ -331,7 +342,9 @@ class Store:
         ok = np.array([r[1] == EPISODE_OK for r in eps], dtype=bool)
         rows = self._db.execute(
             "SELECT idx, k, t, true_state, state_margins, control_margins, pred_mean, pred_cov, status, solve_ms, "
-            "outer_iterations, inner_iterations, collision, nees, control FROM steps WHERE method = ? ORDER BY idx, k",
+            "outer_iterations, inner_iterations, collision, nees, control, "
+            f"{'blocked_by' if 'blocked_by' in self._step_columns() else 'NULL'} "
+            "FROM steps WHERE method = ? ORDER BY idx, k",
             (m,)).fetchall()
         if rows:
             C = len(rows[0][4]) // 8
@@ -340,7 +353,7 @@ class Store:
             C = len(meta.get("state_names") or [])
         E = len(index)
         K = (max(r[1] for r in rows) + 1) if rows else 1
-        col = list(zip(*rows)) if rows else [()] * 15
+        col = list(zip(*rows)) if rows else [()] * 16
         e = np.searchsorted(index, np.array(col[0], dtype=int))
         k = np.array(col[1], dtype=int)
 
@@ -374,5 +387,7 @@ class Store:
             "inner_iterations": grid(ints(11), (), 0, np.int64),
             "status": grid(np.array(col[8], dtype=object) if rows else np.zeros(0, object), (), "", object),
             "control": grid(_stack(col[14], 2), (2,), np.nan, float),
+            "blocked_by": grid(np.array([b or "" for b in col[15]], dtype=object) if rows else np.zeros(0, object),
+                               (), "", object),
             "index": index,
         }
