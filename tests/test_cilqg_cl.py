@@ -1,5 +1,4 @@
 """CILQG-CL in closed loop (notes N27): its one-step prediction means what it says, CILQG's does not."""
-import numpy as np
 import pytest
 from scipy.stats import chi2
 

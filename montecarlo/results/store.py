@@ -185,7 +185,8 @@ class Store:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(_SCHEMA if create else _WEIGHTS_SCHEMA)
-        if "blocked_by" not in self._step_columns():  # a store made before the column
+        columns = self._step_columns()
+        if columns and "blocked_by" not in columns:  # a store made before the column
             self._db.execute("ALTER TABLE steps ADD COLUMN blocked_by TEXT")
 
     def _step_columns(self):
