@@ -15,7 +15,7 @@ built here from a *path of states to follow* by one simple feedback rollout (`tr
   obstacle's axis and the plan can end braking in front of it.  Each detour passes the obstacle
   on one side, and `cilqg.problem.solve` keeps the best plan of all the starts.
 
-`blocking_obstacle` tells a plan that stops in front of an obstacle (``Plan.blocked``).
+`blocking_obstacle` tells a plan that does not get past an obstacle (``Plan.blocked``).
 
 The feedback law (in the frame of the target state ``r_k``, errors ``e = x - r``) is the target's
 control plus a critically damped correction: along the path ``a = a_r - e_v / tau - e_lon / tau^2``,
@@ -165,9 +165,10 @@ def detours(problem, u_lo, u_hi, z=0.0, cov_mode=COV_NONE):
 
 
 def blocking_obstacle(problem, states):
-    """Index of the static obstacle a plan stopped in front of, or None: an obstacle whose margin
+    """Index of the static obstacle a plan does not get past, or None: an obstacle whose margin
     comes within ``NEAR_REFERENCE`` of the reference, which the reference passes within the
-    horizon while the plan ends before reaching it (the nearest such one)."""
+    horizon while the plan ends in front of it or beside it, before the far end of its margin
+    (the nearest such one)."""
     if not len(problem.polygons):
         return None
     obs = problem.obstacle_arrays()
@@ -182,6 +183,6 @@ def blocking_obstacle(problem, states):
         margin, n = float(problem.poly_margin[i]), len(problem.polygons[i])
         s_in, s_out = along[v:v + n].min() - margin, along[v:v + n].max() + margin
         v += n
-        if along[0] < s_in and s[-1] > s_out and s_in < first:
+        if along[0] < s_out and s[-1] > s_out and s_in < first:
             blocked, first = int(i), s_in
     return blocked

@@ -154,14 +154,14 @@ class Plan:
     backoffs: int = 0         # outer iterations that backed off towards the last feasible plan
     final_backoff: bool = False  # the returned plan is such a back-off (not the last inner loop's output)
     profile: dict = None      # phase -> seconds, when solved with profile=True
-    blocked_by: str = ""      # the obstacle (``obstacle<i>``) the plan stops in front of (`guess.blocking_obstacle`)
+    blocked_by: str = ""      # the obstacle (``obstacle<i>``) the plan does not get past (`guess.blocking_obstacle`)
     starts: int = 1           # the starts Algorithm 1 ran from (more than one: the detours of notes N26)
     barrier_cost: float = 0.0  # the constraint part of the last inner loop's objective (barrier at barrier_t,
                                # GBSP: soft penalty); cost + barrier_cost is the objective it minimized
 
     @property
     def blocked(self):
-        """The plan stops in front of an obstacle (its status alone would not say so)."""
+        """The plan stops before it gets past an obstacle (its status alone would not say so)."""
         return bool(self.blocked_by)
 
 
@@ -228,13 +228,14 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     mean in closed loop (`guess.track`, notes N25), and that is the start if it is strictly
     feasible or less violating than ``warm_start`` applied open loop.  A cold start whose zero-control rollout and reference run into
     a static obstacle's margin also tries the detours around it (``detour``, `guess.detours`, notes
-    N26) and keeps the best plan: one that does not stop in front of an obstacle, converged,
+    N26) and keeps the best plan: one that gets past the obstacles, converged,
     feasible, then of least tracking cost; its iterations and time are those of all the starts.
-    A warm start that ends at ``max_iterations`` is compared in the same way with the cold starts
-    (notes N29): a shifted plan can sit in a slow basin (a crawl after a braking fallback) that the
-    outer loop leaves only a little per iteration.
+    A warm start that ends at ``max_iterations``, or whose plan does not get past an obstacle, is
+    compared in the same way with the cold starts (notes N29): a shifted plan can sit in a slow
+    basin (a crawl after phase I or a braking fallback) that the outer loop leaves only a little
+    per iteration, or not at all.
     The returned plan always holds controls; its ``status`` says whether the solver converged and
-    ``blocked_by`` whether it stopped in front of an obstacle.
+    ``blocked_by`` whether it stopped before it got past an obstacle.
     """
     m = get_method(method) if isinstance(method, str) else method
     N = problem.horizon
@@ -260,16 +261,16 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
         r = _k.run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer)
         outer, inner = outer + r.outer_iterations, inner + r.inner_iterations
-        if i == 0 and warm and r.status == _k.STATUS_MAX_ITER:
+        blocked = blocking_obstacle(problem, X) if warm or len(starts) > 1 else None
+        if i == 0 and warm and (r.status == _k.STATUS_MAX_ITER or blocked is not None):
             starts += cold_starts(problem, m, u_lo, u_hi, detour)  # a warm start in a slow basin (notes N29)
-        blocked = blocking_obstacle(problem, X) if len(starts) > 1 else None
         key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0, r.cost)
         if best is None or key < best[0]:
             best = (key, r, X, U, Sigma, blocked)
         i += 1
     _, r, X, U, Sigma, blocked = best
     solve_ms = 1e3 * (time.perf_counter() - t0)
-    if len(starts) == 1:  # a report on the plan, not part of the solve
+    if len(starts) == 1 and not warm:  # a report on the plan, not part of the solve
         blocked = blocking_obstacle(problem, X)
     prof_dict = None
     if profile:

@@ -38,7 +38,7 @@ class StepRecord:
     obstacle_true: np.ndarray = None   # (M, 2) true moving-obstacle positions
     obstacle_mean: np.ndarray = None   # (M, N+1, 2) their predicted means given to the planner
     obstacle_cov: np.ndarray = None    # (M, N+1, 2, 2) and covariances
-    blocked_by: str = ""               # the obstacle the plan stops in front of (`cilqg.problem.Plan.blocked_by`)
+    blocked_by: str = ""               # the obstacle the plan does not get past (`cilqg.problem.Plan.blocked_by`)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Closed-loop replans whose plan stops in front of an obstacle (`cilqg.problem.Plan.blocked_by`):
+"""Closed-loop replans whose plan does not get past an obstacle (`cilqg.problem.Plan.blocked_by`):
 each step records it, the store keeps it (and a store made before the column reads it as none),
 the summary counts the share, and `validate`, the report and the recordings show it."""
 import json

@@ -280,3 +280,31 @@ def test_closed_loop_cilqg_cl_does_not_stall_inside_a_margin(index):
     assert result.status == "ok"
     assert len(result.steps) < scenario.episode_steps  # it reached the stop distance
     assert max(float(np.max(s.state_margins[:-1])) for s in result.steps) <= 0.0
+
+
+def test_a_plan_that_ends_beside_an_obstacle_has_not_got_past_it():
+    """`guess.blocking_obstacle`: a plan that ends between the near and far end of an obstacle's
+    margin (a crawl into the two-static gap) has not got past it, as one that ends in front of it;
+    one that ends beyond the margin has."""
+    from cilqg.guess import blocking_obstacle
+    problem = load("two-static").problem()
+    plan = solve(problem, "cilqg")
+    assert blocking_obstacle(problem, plan.states) is None
+    xs = np.concatenate([np.asarray(p)[:, 0] for p in problem.polygons])
+    for end_x, blocked in ((xs.min() - 3.0, True), (0.5 * (xs.min() + xs.max()), True), (xs.max() + 5.0, False)):
+        states = plan.states.copy()
+        states[:, 0] = np.minimum(states[:, 0], end_x)
+        assert (blocking_obstacle(problem, states) is not None) == blocked, end_x
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", [13, 51, 54, 151])
+def test_closed_loop_cilqg_cl_does_not_crawl_to_a_stop_at_the_gap(index):
+    """Two-static episodes (seed 0) in which CILQG-CL's warm starts converged, replan after replan,
+    to crawls into the gap that ended beside the obstacles, until the vehicle stopped at the gap's
+    entrance (notes N29): with such plans compared with the cold starts, each reaches the stop distance."""
+    from montecarlo.loop.episode import run_episode
+    scenario = load("two-static")
+    result = run_episode(scenario, "cilqg-cl", index, 0, keep_plans=False)
+    assert result.status == "ok"
+    assert len(result.steps) < scenario.episode_steps

@@ -62,7 +62,7 @@ def run_plan(args):
         print(json.dumps(out))
         return 0
     v = np.asarray(out["states"])[:, 2]
-    stopped = f", stopped in front of {plan.blocked_by}" if plan.blocked else ""
+    stopped = f", stops before it gets past {plan.blocked_by}" if plan.blocked else ""
     print(f"{sc.name} / {method}: {plan.status}{stopped} in {plan.solve_ms:.2f} ms "
           f"({plan.outer_iterations} outer, {plan.inner_iterations} inner iterations), tracking cost {plan.cost:.3f} "
           f"(+ barrier {plan.barrier_cost:.3f})")

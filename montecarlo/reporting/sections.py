@@ -306,7 +306,7 @@ def section_iterations(doc, data, rel):
     doc.table(("method", "replans", "inner mean", "inner p50", "inner p95", "inner max", "outer mean", "outer p50",
                "outer max"), rows)
     doc.p("Planner status of the replans (`fallback`: the plan was not finite or the planner raised, and the "
-          "previous plan shifted by one step was applied), and the replans whose plan stops in front of an "
+          "previous plan shifted by one step was applied), and the replans whose plan does not get past an "
           "obstacle the reference passes within the horizon, whatever their status (`Plan.blocked_by`):")
     doc.table(["method"] + [f"`{v}`" for v in names] + ["stops before an obstacle"], statuses)
 

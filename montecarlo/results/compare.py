@@ -5,7 +5,7 @@ Per (scenario, method) row, from the store alone (the scenario is rebuilt from i
 * the verdict's worst pair, its family-wise one-sided bounds ``[L, U]`` (`stats.verdict`), the
   verdict and the pairs left out for too few trials;
 * the episode-violation rate and the share of infeasible replans (`stats.replan_mix`), and in the
-  JSON (``blocked_replans``) the share of replans whose plan stopped in front of an obstacle;
+  JSON (``blocked_replans``) the share of replans whose plan did not get past an obstacle;
 * ``passed``: the share of episodes whose vehicle got past every static obstacle (its progress
   along the reference beyond the far end of the obstacle's margin), None without static obstacles;
 * the time to the stop distance, its median over all episodes with the ones that never reached it

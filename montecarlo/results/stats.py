@@ -231,8 +231,8 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
     ``trials[k] = #episodes reaching step k`` and ``counts[k, i] = #those violating i at k``;
     the verdict tests ``counts/trials`` against ``target = 1 - p`` with family-wise ``confidence``.
     ``status`` (the per-step planner statuses, optional) adds ``replans``, their `replan_mix`;
-    ``blocked_by`` (per step, the obstacle the plan stopped in front of or ``""``) adds
-    ``replans_blocked``, the share of those replans whose plan stopped in front of an obstacle.
+    ``blocked_by`` (per step, the obstacle the plan did not get past, or ``""``) adds
+    ``replans_blocked``, the share of those replans whose plan did not get past an obstacle.
     """
     ok = np.asarray(episodes_ok, bool)
     valid = np.asarray(valid, bool)[ok]

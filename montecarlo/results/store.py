@@ -23,7 +23,7 @@ Layout (``DIR/campaign.sqlite``, `STORE_FILENAME`; WAL journal, ``synchronous=NO
   (calibration: predicted vs empirical spread).
 * ``status`` of an episode is ``"ok"`` or ``"error"`` (then ``error`` holds the traceback and the
   step rows hold the steps it completed); of a step, the planner's status or ``"fallback"``, and
-  ``blocked_by`` the obstacle (``obstacle<i>``) its plan stops in front of, ``""`` if none
+  ``blocked_by`` the obstacle (``obstacle<i>``) its plan does not get past, ``""`` if none
   (`cilqg.problem.Plan.blocked_by`).  A store made before that column gets it (NULL, read as
   ``""``) when opened for writing.
 * ``mcap``/``rrd`` are NULL unless the episode was recorded; then they hold the file's path
