@@ -155,7 +155,7 @@ class Plan:
     final_backoff: bool = False  # the returned plan is such a back-off (not the last inner loop's output)
     profile: dict = None      # phase -> seconds, when solved with profile=True
     blocked_by: str = ""      # the obstacle (``obstacle<i>``) the plan does not get past (`guess.blocking_obstacle`)
-    starts: int = 1           # the starts Algorithm 1 ran from (more than one: the detours of notes N26)
+    starts: int = 1           # the starts Algorithm 1 ran from (more: the detours of N26, the cold starts of N29)
     barrier_cost: float = 0.0  # the constraint part of the last inner loop's objective (barrier at barrier_t,
                                # GBSP: soft penalty); cost + barrier_cost is the objective it minimized
 
@@ -243,34 +243,36 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     timer = _k.timer(profile)
     t0 = time.perf_counter()
     x0 = np.ascontiguousarray(problem.x0, float)
-    U0 = np.zeros((N, NU)) if warm_start is None else np.ascontiguousarray(warm_start, dtype=float)
-    U1 = _NO_START
-    if warm_start is not None and warm_states is not None:
-        U1 = track(x0, np.ascontiguousarray(warm_states, float), U0, u_lo, u_hi, float(problem.dt),
-                   float(problem.wheelbase), np.empty((N + 1, NX)), np.empty((N, NU)))[1]
+    warm = warm_start is not None
+    if warm:
+        U0, U1 = np.ascontiguousarray(warm_start, dtype=float), _NO_START
+        if warm_states is not None:
+            U1 = track(x0, np.ascontiguousarray(warm_states, float), U0, u_lo, u_hi, float(problem.dt),
+                       float(problem.wheelbase), np.empty((N + 1, NX)), np.empty((N, NU)))[1]
+        starts = [(U0, U1, True)]
+    else:
+        starts = cold_starts(problem, m, u_lo, u_hi, detour)
     common = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
               np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
-    warm = warm_start is not None
     settings = {w: kernel_settings(problem, m, warm=w) for w in {warm, False}}
-    starts = [(U0, U1, warm)]
-    if not warm and detour:
-        starts += cold_starts(problem, m, u_lo, u_hi)[1:]
-    best, outer, inner, i = None, 0, 0, 0
-    while i < len(starts):
-        U_start, U_alt, from_warm = starts[i]
+    compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
+
+    def attempt(U_start, U_alt, from_warm):
+        """One run of Algorithm 1: ``(key, result, X, U, Sigma, blocked)``, the least key the best."""
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
         r = _k.run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer)
-        outer, inner = outer + r.outer_iterations, inner + r.inner_iterations
-        blocked = blocking_obstacle(problem, X) if warm or len(starts) > 1 else None
-        if i == 0 and warm and (r.status == _k.STATUS_MAX_ITER or blocked is not None):
-            starts += cold_starts(problem, m, u_lo, u_hi, detour)  # a warm start in a slow basin (notes N29)
+        blocked = blocking_obstacle(problem, X) if compared else None
         key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0, r.cost)
-        if best is None or key < best[0]:
-            best = (key, r, X, U, Sigma, blocked)
-        i += 1
-    _, r, X, U, Sigma, blocked = best
+        return key, r, X, U, Sigma, blocked
+
+    runs = [attempt(*start) for start in starts]
+    if warm and (runs[0][1].status == _k.STATUS_MAX_ITER or runs[0][5] is not None):
+        runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
+    _, r, X, U, Sigma, blocked = min(runs, key=lambda run: run[0])
+    outer = sum(run[1].outer_iterations for run in runs)
+    inner = sum(run[1].inner_iterations for run in runs)
     solve_ms = 1e3 * (time.perf_counter() - t0)
-    if len(starts) == 1 and not warm:  # a report on the plan, not part of the solve
+    if not compared:  # a report on the plan, not part of the solve
         blocked = blocking_obstacle(problem, X)
     prof_dict = None
     if profile:
@@ -279,7 +281,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 solve_ms=solve_ms, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
                 barrier_cost=r.barrier_cost, max_constraint=r.max_constraint, barrier_t=r.barrier_t,
                 backoffs=r.backoffs, final_backoff=r.final_backoff, profile=prof_dict,
-                blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(starts))
+                blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs))
 
 
 def closed_loop_covariance(problem, states, controls):

@@ -138,7 +138,8 @@ def _stopping(st, interval=None):
 _ROW_LABELS = ("episodes", "failed", "max step violation rate", "  worst step / constraint", "episode violation [95%]",
                "collision rate", "control violation rate", "NEES mean [95% band]", "solve ms mean / p95 / max",
                "replans conv / infeas / maxit / fallback", "  plan stops before an obstacle",
-               "reached stop distance / mean time", "verdict", "  episodes to settle", "  pairs left out: too few trials", "  stopping rule")
+               "reached stop distance / mean time", "verdict", "  episodes to settle",
+               "  pairs left out: too few trials", "  stopping rule")
 #: More rows when a method was importance-sampled (``--estimator is``).
 _IS_ROW_LABELS = ("IS worst pair failure ESS / ESS", "IS worst pair relative SE", "IS any-violation failure ESS / ESS",
                   "IS any-violation relative SE", "IS proposal")

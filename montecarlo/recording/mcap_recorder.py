@@ -228,7 +228,7 @@ class McapRecorder(RecorderBase):
             **head, "status": str(rec.status), "solve_ms": _finite_or_none(rec.solve_ms),
             "outer_iterations": int(rec.outer_iterations), "inner_iterations": int(rec.inner_iterations),
             "fallback": bool(rec.fallback), "nees": _finite_or_none(rec.nees), "collision": bool(rec.collision),
-            "blocked_by": str(getattr(rec, "blocked_by", "") or "")},
+            "blocked_by": str(rec.blocked_by)},
             t_ns, seq)
 
     def _step(self, rec):

@@ -299,7 +299,7 @@ def section_iterations(doc, data, rel):
         else:
             rows.append((f"`{md.name}`", 0) + ("—",) * 7)
         st = md.a["status"][sel]
-        stopped = md.a["blocked_by"][sel] != "" if "blocked_by" in md.a else np.zeros(st.shape, bool)
+        stopped = md.a["blocked_by"][sel] != ""
         statuses.append([f"`{md.name}`"] + [f"{int(np.sum(st == v))} ({np.mean(st == v):.1%})" if st.size else "—"
                                             for v in names]
                         + [f"{int(stopped.sum())} ({stopped.mean():.1%})" if st.size else "—"])

@@ -241,11 +241,14 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
     col = np.asarray(collision, bool)[ok] & valid
     nees = np.asarray(nees, float)[ok]
     solve_ms = np.asarray(solve_ms, float)[ok]
-    replans = {} if status is None else {"replans": replan_mix(np.asarray(status, dtype=object)[ok], valid)}
-    if status is not None and blocked_by is not None:
-        replanned = valid & (np.asarray(status, dtype=object)[ok] != "")
-        replans["replans_blocked"] = _fraction(int((replanned & (np.asarray(blocked_by, dtype=object)[ok] != "")).sum()),
-                                               int(replanned.sum()))
+    replans = {}
+    if status is not None:
+        status = np.asarray(status, dtype=object)[ok]
+        replans["replans"] = replan_mix(status, valid)
+        if blocked_by is not None:
+            replanned = valid & (status != "")
+            stopped = replanned & (np.asarray(blocked_by, dtype=object)[ok] != "")
+            replans["replans_blocked"] = _fraction(int(stopped.sum()), int(replanned.sum()))
     E, K, C = sv.shape
     names = list(state_names) if state_names is not None else [str(i) for i in range(C)]
 

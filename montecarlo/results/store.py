@@ -129,7 +129,7 @@ def step_row(method, index, rec):
             _blob(rec.control), _blob(rec.applied), _blob(rec.state_margins), _blob(rec.control_margins),
             _blob(pm), _blob(pc), str(rec.status), _real(rec.solve_ms), int(rec.outer_iterations),
             int(rec.inner_iterations), int(bool(rec.collision)), _real(rec.nees), int(bool(rec.fallback)),
-            str(getattr(rec, "blocked_by", "") or ""))
+            str(rec.blocked_by))
 
 
 def _stack(blobs, width):
@@ -313,7 +313,8 @@ class Store:
 
     def step_rows(self, method=None):
         """Raw step rows as dicts (BLOBs as bytes), ordered by method, index and step."""
-        cols = [c if c in self._step_columns() else f"'' AS {c}" for c in _STEP_COLS]
+        present = self._step_columns()
+        cols = [c if c in present else f"'' AS {c}" for c in _STEP_COLS]
         sql = f"SELECT {', '.join(cols)} FROM steps"
         cur = (self._db.execute(sql + " WHERE method = ? ORDER BY idx, k", (str(method),)) if method is not None
                else self._db.execute(sql + " ORDER BY method, idx, k"))
