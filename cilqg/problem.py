@@ -23,6 +23,7 @@ class Method:
     penalty: int         # BARRIER (hard, log barrier) or SOFT (quadratic penalty)
     tighten: bool        # False: deterministic planning, gamma = 0 (CILQR)
     label: str = ""
+    recover: bool = False  # an infeasible plan is recovered within the least relaxation (notes N30)
 
 
 METHODS = {
@@ -30,7 +31,7 @@ METHODS = {
     "cilqr": Method("cilqr", COV_NONE, BARRIER, False, "CILQR"),
     "gbsp": Method("gbsp", COV_CLOSED, SOFT, True, "GBSP"),
     "open-cilqg": Method("open-cilqg", COV_OPEN, BARRIER, True, "Open CILQG"),
-    "cilqg-cl": Method("cilqg-cl", COV_PRIOR, BARRIER, True, "CILQG-CL"),
+    "cilqg-cl": Method("cilqg-cl", COV_PRIOR, BARRIER, True, "CILQG-CL", recover=True),
 }
 
 
@@ -158,6 +159,8 @@ class Plan:
     starts: int = 1           # the starts Algorithm 1 ran from (more: the detours of N26, the cold starts of N29)
     barrier_cost: float = 0.0  # the constraint part of the last inner loop's objective (barrier at barrier_t,
                                # GBSP: soft penalty); cost + barrier_cost is the objective it minimized
+    relaxation: float = 0.0   # status ``recovered``: the largest slack its relaxed constraints were given [m] (notes N30)
+    relaxed_steps: int = 0    # and the last step with a relaxed constraint
 
     @property
     def blocked(self):
@@ -191,7 +194,7 @@ def kernel_settings(problem, method, warm=False):
         tol_x=float(s.tol_x), rho0=float(s.rho0), rho_max=float(s.rho_max), meas_floor=float(problem.meas_floor),
         backoff=float(s.backoff) if tighten else 0.0, speed_sensitivity=1.0 if s.speed_sensitivity else 0.0,
         max_outer=int(s.max_outer), max_inner=int(s.max_inner), max_line_search=int(s.max_line_search),
-        cov_mode=int(method.covariance), penalty=int(method.penalty))
+        cov_mode=int(method.covariance), penalty=int(method.penalty), recover=int(method.recover))
 
 
 def kernel_belief(problem):
@@ -257,18 +260,23 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     settings = {w: kernel_settings(problem, m, warm=w) for w in {warm, False}}
     compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
 
+    nc = n_state_constraints(common[4])
+
     def attempt(U_start, U_alt, from_warm):
-        """One run of Algorithm 1: ``(key, result, X, U, Sigma, blocked)``, the least key the best."""
+        """One run of Algorithm 1: ``(key, result, X, U, Sigma, blocked, relax)``, the least key the best."""
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
-        r = _k.run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer)
+        relax = np.empty((N + 1, nc))
+        r = _k.run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax)
         blocked = blocking_obstacle(problem, X) if compared else None
-        key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0, r.cost)
-        return key, r, X, U, Sigma, blocked
+        key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0,
+               r.status != _k.STATUS_RECOVERED, r.cost)
+        return key, r, X, U, Sigma, blocked, relax
 
     runs = [attempt(*start) for start in starts]
     if warm and (runs[0][1].status == _k.STATUS_MAX_ITER or runs[0][5] is not None):
         runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
-    _, r, X, U, Sigma, blocked = min(runs, key=lambda run: run[0])
+    _, r, X, U, Sigma, blocked, relax = min(runs, key=lambda run: run[0])
+    relaxed = np.flatnonzero(relax.max(axis=1, initial=0.0) > 0.0)
     outer = sum(run[1].outer_iterations for run in runs)
     inner = sum(run[1].inner_iterations for run in runs)
     solve_ms = 1e3 * (time.perf_counter() - t0)
@@ -281,7 +289,8 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 solve_ms=solve_ms, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
                 barrier_cost=r.barrier_cost, max_constraint=r.max_constraint, barrier_t=r.barrier_t,
                 backoffs=r.backoffs, final_backoff=r.final_backoff, profile=prof_dict,
-                blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs))
+                blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs),
+                relaxation=float(relax.max(initial=0.0)), relaxed_steps=int(relaxed[-1]) if relaxed.size else 0)
 
 
 def closed_loop_covariance(problem, states, controls):

@@ -13,7 +13,8 @@ from numba import njit, types
 from .barrier import BARRIER, Penalty
 from .belief import Belief, variance_propagation
 from .chance import Obstacles, chance_constraint, n_state_constraints
-from .ilqr import Constraints, backward_pass, evaluate, line_search, linearize, max_constraint, plan_tracking_cost
+from .ilqr import (Constraints, backward_pass, evaluate, line_search, linearize, max_constraint,
+                   plan_tracking_cost, state_constraint_value)
 from .model import NU, NW, NX, dynamics, rollout
 
 
@@ -45,6 +46,7 @@ class Settings(NamedTuple):
     max_line_search: int
     cov_mode: int             # belief.COV_CLOSED, COV_OPEN, COV_NONE or COV_PRIOR
     penalty: int              # barrier.BARRIER or SOFT
+    recover: int              # 1: an infeasible plan is recovered within the least relaxation (`recover`, notes N30)
 
 
 class Result(NamedTuple):
@@ -81,6 +83,7 @@ class Workspace(NamedTuple):
     dgamma_dv: np.ndarray     # (nc,) the tightening's change with speed,
     obstacle_cov: np.ndarray  # (nc, 2, 2) each constraint's obstacle position covariance,
     tightened: np.ndarray     # (nc,) bool: and whether it is a chance constraint
+    relax: np.ndarray         # (N+1, nc) slack allowed on each tightened constraint (zeros: the problem as posed; notes N30)
 
 
 class Timer(NamedTuple):
@@ -91,8 +94,8 @@ class Timer(NamedTuple):
     seconds: np.ndarray       # (N_PHASES,) seconds accumulated per phase, in the order of PHASE_NAMES
 
 
-STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_INFEASIBLE, STATUS_NUMERICAL = 0, 1, 2, 3
-STATUS_NAMES = ("converged", "max_iterations", "infeasible", "numerical_failure")
+STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_INFEASIBLE, STATUS_NUMERICAL, STATUS_RECOVERED = 0, 1, 2, 3, 4
+STATUS_NAMES = ("converged", "max_iterations", "infeasible", "numerical_failure", "recovered")
 
 # --- profile phases (seconds, accumulated when profiling is on)
 PHASE_NAMES = ("linearization", "variance propagation", "chance transform", "backward pass",
@@ -157,7 +160,8 @@ def workspace(N, nc):
                      kff=np.zeros((N, NU)), Kfb=np.zeros((N, NU, NX)), Xn=np.empty((N + 1, NX)), Un=np.empty((N, NU)),
                      Xprev=np.empty((N + 1, NX)), Uprev=np.empty((N, NU)), Utry=np.empty((N, NU)),
                      dSigma_dv=np.zeros((N + 1, NX, NX)), Gk=np.empty((nc, NX)), mk=np.empty(nc), gk=np.empty(nc),
-                     dgamma_dv=np.empty(nc), obstacle_cov=np.empty((nc, 2, 2)), tightened=np.empty(nc, np.bool_))
+                     dgamma_dv=np.empty(nc), obstacle_cov=np.empty((nc, 2, 2)), tightened=np.empty(nc, np.bool_),
+                     relax=np.zeros((N + 1, nc)))
 
 
 @njit(cache=True, inline='always')
@@ -175,7 +179,7 @@ def cold_start(settings):
                     delta=s.delta, weight=s.weight, tol_inner=s.tol_inner, tol_x=s.tol_x, rho0=s.rho0,
                     rho_max=s.rho_max, meas_floor=s.meas_floor, backoff=s.backoff,
                     speed_sensitivity=s.speed_sensitivity, max_outer=s.max_outer, max_inner=s.max_inner,
-                    max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty)
+                    max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty, recover=s.recover)
 
 
 @njit(cache=True)
@@ -229,11 +233,12 @@ def linearize_chance_constraints(X, Sigma, obstacles, settings, cons, work):
     ``gamma(v) ~ gamma + dgamma/dv (v - v_bar)``: slowing down shrinks the belief, and the inner
     loop can see it (with 0, the paper's fixed tightening).  ``backoff`` is a small extra slack on
     every chance constraint, room for the belief to change between outer iterations so that the
-    inner loop's plan stays feasible for its own belief.
+    inner loop's plan stays feasible for its own belief.  ``work.relax`` is subtracted from every
+    tightening: the slack the recovery of an infeasible plan allows (`recover`, zeros otherwise).
     """
     G, m, gamma = cons.G, cons.m, cons.gamma
     Gk, mk, gk, dgamma_dv, extra, tight = work.Gk, work.mk, work.gk, work.dgamma_dv, work.obstacle_cov, work.tightened
-    dSigma_dv = work.dSigma_dv
+    dSigma_dv, relax = work.dSigma_dv, work.relax
     nc, z, sens, backoff = m.shape[1], settings.z, settings.speed_sensitivity, settings.backoff
     for k in range(1, X.shape[0]):
         chance_constraint(X[k], k, Sigma[k], dSigma_dv[k], z, obstacles, Gk, mk, gamma[k], dgamma_dv, extra,
@@ -245,6 +250,7 @@ def linearize_chance_constraints(X, Sigma, obstacles, settings, cons, work):
             m[k, i] = mk[i] - sens * dgamma_dv[i] * X[k, 2]
             if tight[i]:
                 gamma[k, i] += backoff
+            gamma[k, i] -= relax[k, i]
 
 
 @njit(cache=True)
@@ -308,8 +314,11 @@ V_CRAWL = 0.02  # [m/s] the braking fallback's final speed (strictly inside v >=
 
 
 @njit(cache=True)
-def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer):
+def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
     """Algorithm 1 (CILQG Algorithm), from the control sequence ``U0``; returns its `Result`.
+
+    ``relax`` ``(N+1, nc)``: slack on each tightened state constraint, zeros for the problem as posed
+    (the recovery of notes N30 solves within a relaxation).
 
     x_bar <- forward simulation of u_bar under zero noise                          (line 1)
     while not converged:                                                           (outer loop)
@@ -327,6 +336,7 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     barrier = settings.penalty == BARRIER
     nc = n_state_constraints(obstacles)
     cons, work = constraints(N, nc, u_lo, u_hi), workspace(N, nc)
+    work.relax[:] = relax
     Xprev, Uprev = work.Xprev, work.Uprev
     U[:] = U0
     rollout(x0, U, settings.dt, settings.wheelbase, X)                                     # line 1
@@ -401,9 +411,54 @@ def with_iterations(r, outer, inner):
                   final_backoff=r.final_backoff)
 
 
+RECOVERY_SLACK = 1e-3  # [constraint units, m] room left inside each relaxed constraint: a strictly feasible start
+
+
 @njit(cache=True)
-def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer):
-    """Algorithm 1 from the warm start, with the documented way out of an infeasible start (notes N19-N20).
+def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, result, relax):
+    """Notes N30.  Recover the least violating plan ``(X, U)`` of an infeasible ``result``: relax each
+    tightened state constraint it violates by that violation, and solve within the relaxation.
+
+        U <- U clipped strictly inside the control bounds (they are not relaxed); X <- its rollout
+        s_{k,i} = c_{k,i}(X, U) + slack  where c_{k,i} = G x_k + m + gamma >= 0, else 0
+        Algorithm 1 from (X, U) on  G x_k + m + gamma - s_{k,i} <= 0     (a strictly feasible start)
+
+    The chance constraints the plan meets it keeps at p, and the others no worse than the least
+    violating plan.  On success ``(X, U, Sigma)`` hold the recovered plan, ``relax`` its ``s``, and the
+    `Result` has status ``STATUS_RECOVERED``, the iterations of both runs and the plan's largest
+    unrelaxed constraint value (> 0); otherwise ``result`` comes back unchanged with ``relax`` zero.
+    """
+    N, nc = U.shape[0], n_state_constraints(obstacles)
+    cons, work = constraints(N, nc, u_lo, u_hi), workspace(N, nc)
+    relax[:] = 0.0
+    Xr, Ur, Sr = np.empty_like(X), U.copy(), np.empty_like(Sigma)
+    for k in range(N):  # the control bounds are not relaxed: the start's controls strictly inside them
+        for i in range(NU):
+            inset = RECOVERY_SLACK * (u_hi[i] - u_lo[i])
+            Ur[k, i] = min(max(Ur[k, i], u_lo[i] + inset), u_hi[i] - inset)
+    rollout(x0, Ur, settings.dt, settings.wheelbase, Xr)
+    belief_and_constraints(Xr, Ur, belief, obstacles, settings, Sr, cons, work, timer)
+    for k in range(1, N + 1):
+        x = (Xr[k, 0], Xr[k, 1], Xr[k, 2], Xr[k, 3])
+        for i in range(nc):
+            c = state_constraint_value(cons.G, cons.m, cons.gamma, k, i, x)
+            if c >= 0.0:
+                relax[k, i] = c + RECOVERY_SLACK
+    r = cilqg_algorithm(x0, Ur.copy(), ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax)
+    outer, inner = result.outer_iterations + r.outer_iterations, result.inner_iterations + r.inner_iterations
+    if r.status == STATUS_NUMERICAL or not r.max_constraint < 0.0:
+        relax[:] = 0.0
+        return with_iterations(result, outer, inner)
+    X[:], U[:], Sigma[:] = Xr, Ur, Sr
+    unrelaxed = belief_and_constraints(X, U, belief, obstacles, settings, Sr, cons, work, timer)
+    return Result(status=STATUS_RECOVERED, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
+                  barrier_cost=r.barrier_cost, max_constraint=unrelaxed, barrier_t=r.barrier_t, backoffs=r.backoffs,
+                  final_backoff=r.final_backoff)
+
+
+@njit(cache=True)
+def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
+    """Algorithm 1 from the warm start, with the documented way out of an infeasible start (notes N19-N20, N30).
 
     ``U1``: a second warm start (the previous plan followed in closed loop, notes N25), or an empty
     ``(0, 2)`` array; ``U1`` is taken when its plan is strictly feasible or less violating than ``U0``'s.
@@ -412,13 +467,17 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     promise.  (1) From an infeasible start the relaxed barrier pulls the plan inside.  (2) If the
     result is still infeasible, Algorithm 1 runs again from zero controls (a cold start) and then,
     if need be, from a braking sequence that starts less violating; the least violating plan is
-    returned with the iterations of every run.  Either way the caller gets controls and a status.
+    returned with the iterations of every run.  (3) With ``settings.recover`` that plan is recovered
+    within the least relaxation (`recover`), and ``relax`` (``(N+1, nc)``, zeros otherwise) receives
+    the relaxation.  Either way the caller gets controls and a status.
     """
+    relax[:] = 0.0
     if U1.shape[0] == U0.shape[0]:
         c1 = start_violation(x0, U1, belief, obstacles, u_lo, u_hi, settings, timer)
         if c1 < 0.0 or c1 < start_violation(x0, U0, belief, obstacles, u_lo, u_hi, settings, timer):
             U0 = U1
-    result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer)
+    result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
+                             relax)
     if settings.penalty != BARRIER:
         return result
     Ub, Xb, Sb = np.empty_like(U), np.empty_like(X), np.empty_like(Sigma)
@@ -430,29 +489,31 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
         else:
             braking_sequence(x0, u_lo, u_hi, settings.dt, settings.wheelbase, Ub)
             if start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer) >= result.max_constraint:
-                return result  # braking is no better a start: keep the least-violating plan found
+                break  # braking is no better a start: keep the least-violating plan found
         retry = cilqg_algorithm(x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings),
-                                Xb, Ub, Sb, timer)
+                                Xb, Ub, Sb, timer, relax)
         outer = result.outer_iterations + retry.outer_iterations
         inner = result.inner_iterations + retry.inner_iterations
         if retry.max_constraint < result.max_constraint:
             X[:], U[:], Sigma[:] = Xb, Ub, Sb
             result = retry
         result = with_iterations(result, outer, inner)
+    if result.status == STATUS_INFEASIBLE and settings.recover:
+        result = recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, result, relax)
     return result
 
 
 @njit(cache=True)
-def _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer):
+def _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
     return plan(x0, U0, U1, ref, Qk, Rm, Belief(*belief), Obstacles(*obstacles), u_lo, u_hi, Settings(*settings),
-                X, U, Sigma, Timer(*timer))
+                X, U, Sigma, Timer(*timer), relax)
 
 
-def run_plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer):
+def run_plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
     """`plan` called from Python; returns its `Result`.
 
     The named tuples cross into numba as plain tuples and are named again inside: numba types a
     plain tuple in its C dispatcher but a named tuple in Python, some microseconds a call.
     """
     return _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, tuple(belief), tuple(obstacles), u_lo, u_hi, tuple(settings),
-                           X, U, Sigma, tuple(timer))
+                           X, U, Sigma, tuple(timer), relax)

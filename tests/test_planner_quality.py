@@ -98,8 +98,8 @@ def test_replan_mix_counts_the_valid_steps_only():
     status = np.array([["converged", "infeasible", ""], ["fallback", "converged", "max_iterations"]], dtype=object)
     valid = np.array([[True, True, False], [True, True, False]])
     mix = replan_mix(status, valid)
-    assert list(mix)[:4] == list(REPLAN_STATUSES)
-    assert mix == {"converged": 0.5, "infeasible": 0.25, "max_iterations": 0.0, "fallback": 0.25}
+    assert list(mix) == list(REPLAN_STATUSES)
+    assert mix == {"converged": 0.5, "infeasible": 0.25, "recovered": 0.0, "max_iterations": 0.0, "fallback": 0.25}
     assert replan_mix(np.zeros((0, 3), object))["converged"] is None
     assert replan_mix(np.array(["stopped", "converged"], dtype=object))["stopped"] == 0.5
 
@@ -255,7 +255,7 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
         X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
         alone = K.run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, kernel_belief(problem),
                            problem.obstacle_arrays(), u_lo, u_hi, kernel_settings(problem, m, warm=True), X, U, S,
-                           K.timer(False))
+                           K.timer(False), np.empty((N + 1, len(problem.constraint_names()))))
         if alone.status != K.STATUS_MAX_ITER:
             continue
         found += 1

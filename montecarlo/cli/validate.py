@@ -79,6 +79,7 @@ def _cells(s):
         " / ".join(_num(sm[k], ".1f") for k in ("mean", "p95", "max")),
         _replans(s.get("replans")),
         "-" if s.get("replans_blocked") is None else f"{100.0 * s['replans_blocked']:.1f} %",
+        _relaxation(s.get("recovery_relaxation")),
         _progress(s.get("progress")),
         "no verdict" if verdict is None else verdict.upper() if verdict == "violated" else verdict,
         f"~{settle}" if verdict == "inconclusive" and settle else "-",
@@ -118,10 +119,17 @@ def _undersampled(vd):
 
 
 def _replans(mix):
-    """The replan status mix as ``conv/infeas/maxit/fallback`` percentages (any other status appended)."""
+    """The replan status mix as ``conv/infeas/recov/maxit/fallback`` percentages (any other status appended)."""
     if not mix or mix["converged"] is None:
         return "-"
     return " / ".join(f"{100.0 * share:.0f}" for share in mix.values()) + " %"
+
+
+def _relaxation(r):
+    """The recovered replans' relaxation (notes N30) as ``p50 / p95 m``, ``-`` when there is none."""
+    if not r or not r["n"]:
+        return "-"
+    return f"{r['p50']:.3f} / {r['p95']:.3f} m"
 
 
 def _stopping(st, interval=None):
@@ -137,7 +145,8 @@ def _stopping(st, interval=None):
 
 _ROW_LABELS = ("episodes", "failed", "max step violation rate", "  worst step / constraint", "episode violation [95%]",
                "collision rate", "control violation rate", "NEES mean [95% band]", "solve ms mean / p95 / max",
-               "replans conv / infeas / maxit / fallback", "  plan stops before an obstacle",
+               "replans conv / infeas / recov / maxit / fallback", "  plan stops before an obstacle",
+               "  recovered: relaxation p50 / p95",
                "reached stop distance / mean time", "verdict", "  episodes to settle",
                "  pairs left out: too few trials", "  stopping rule")
 #: More rows when a method was importance-sampled (``--estimator is``).

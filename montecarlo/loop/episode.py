@@ -14,7 +14,8 @@ The episode ends after ``scenario.episode_steps`` steps or once the vehicle has 
 Planner fallback: a plan whose controls are not finite, or a planner that raises, is replaced by
 the previous plan shifted by one step (or, on the first step, by full braking with straight
 wheels); the step records ``fallback = True`` and status ``fallback``.  A plan the planner reports
-``infeasible`` is its least-violating plan and is applied as it is (status recorded).
+``infeasible`` is its least-violating plan, one it reports ``recovered`` the optimum within the least
+relaxation of it (CILQG-CL, notes N30); either is applied as it is (status and relaxation recorded).
 """
 import time
 import traceback
@@ -94,6 +95,7 @@ def _run(scenario, streams, method, result, on_step, keep_plans):
             collision=sim.collision(scenario, world, margins, positions),
             nees=nees(world.x, ekf.mean, ekf.P), fallback=fallback,
             blocked_by="" if fallback else plan.blocked_by,
+            relaxation=0.0 if fallback else plan.relaxation,
         )
         if keep_plans and plan is not None:
             rec.plan_states, rec.plan_cov = plan.states, plan.cov

@@ -4,8 +4,9 @@ Per (scenario, method) row, from the store alone (the scenario is rebuilt from i
 
 * the verdict's worst pair, its family-wise one-sided bounds ``[L, U]`` (`stats.verdict`), the
   verdict and the pairs left out for too few trials;
-* the episode-violation rate and the share of infeasible replans (`stats.replan_mix`), and in the
-  JSON (``blocked_replans``) the share of replans whose plan did not get past an obstacle;
+* the episode-violation rate, the shares of infeasible (unrecovered) and of recovered replans
+  (`stats.replan_mix`, notes N30), and in the JSON (``blocked_replans``) the share of replans whose
+  plan did not get past an obstacle;
 * ``passed``: the share of episodes whose vehicle got past every static obstacle (its progress
   along the reference beyond the far end of the obstacle's margin), None without static obstacles;
 * the time to the stop distance, its median over all episodes with the ones that never reached it
@@ -96,6 +97,7 @@ def _row(store, method, scenario, meta):
         "worst_upper": vd["worst_upper"], "verdict": s["verdict"], "undersampled": vd["undersampled"],
         "pairs": vd["pairs"], "episode_violation": s["episode_violation"]["rate"],
         "infeasible_replans": (s.get("replans") or {}).get("infeasible"),
+        "recovered_replans": (s.get("replans") or {}).get("recovered"),
         "max_iterations_replans": (s.get("replans") or {}).get("max_iterations"),
         "blocked_replans": s.get("replans_blocked"),
         "passed": None if passed is None else float(passed.mean()),
@@ -127,7 +129,7 @@ def _pct(x, digits=2):
 def format_comparison(rows):
     """A Markdown table of `compare_runs` rows."""
     head = ("| scenario | method | episodes | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
-            "| episode violation | infeasible / max-iter replans | passed obstacles | time to stop (median) "
+            "| episode violation | infeasible / recovered / max-iter replans | passed obstacles | time to stop (median) "
             "| progress speed | tracking cost | solve ms mean / p95 |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -138,7 +140,8 @@ def format_comparison(rows):
         lines.append(" | ".join([
             f"| {r['scenario']}", r["method"], str(r["episodes"]), worst, band,
             f"{r['verdict'] or 'no verdict'} ({r['undersampled']} of {r['pairs']})", _pct(r["episode_violation"], 1),
-            f"{_pct(r['infeasible_replans'], 1)} / {_pct(r['max_iterations_replans'], 1)}",
+            f"{_pct(r['infeasible_replans'], 1)} / {_pct(r['recovered_replans'], 1)} / "
+            f"{_pct(r['max_iterations_replans'], 1)}",
             _pct(r["passed"], 1), "-" if t is None else ("> limit" if not np.isfinite(t) else f"{t:.1f} s"),
             "-" if r["progress_speed_mean"] is None else f"{r['progress_speed_mean']:.2f} m/s",
             "-" if r["tracking_cost_mean"] is None else f"{r['tracking_cost_mean']:.1f}",

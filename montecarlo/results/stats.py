@@ -175,7 +175,7 @@ def _solve_stats(solve_ms, valid):
 
 
 #: The replan statuses every status mix names (`replan_mix`), besides any other the planner reported.
-REPLAN_STATUSES = ("converged", "infeasible", "max_iterations", "fallback")
+REPLAN_STATUSES = ("converged", "infeasible", "recovered", "max_iterations", "fallback")
 
 
 def replan_mix(status, valid=None):
@@ -225,14 +225,16 @@ def _per_step(counts, trials, nees, valid, confidence):
 
 
 def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, solve_ms, p,
-              state_names=None, confidence=0.95, status=None, blocked_by=None):
+              state_names=None, confidence=0.95, status=None, blocked_by=None, relaxation=None):
     """One method's campaign summary (see the module docstring).  Failed episodes
     (``episodes_ok = False``) are dropped before anything else; a pair ``(k, i)`` has
     ``trials[k] = #episodes reaching step k`` and ``counts[k, i] = #those violating i at k``;
     the verdict tests ``counts/trials`` against ``target = 1 - p`` with family-wise ``confidence``.
     ``status`` (the per-step planner statuses, optional) adds ``replans``, their `replan_mix`;
     ``blocked_by`` (per step, the obstacle the plan did not get past, or ``""``) adds
-    ``replans_blocked``, the share of those replans whose plan did not get past an obstacle.
+    ``replans_blocked``, the share of those replans whose plan did not get past an obstacle;
+    ``relaxation`` (per step, the largest slack of a ``recovered`` plan's relaxation, notes N30) adds
+    ``recovery_relaxation``, its ``{n, p50, p95, max}`` [m] over the recovered replans.
     """
     ok = np.asarray(episodes_ok, bool)
     valid = np.asarray(valid, bool)[ok]
@@ -249,6 +251,12 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
             replanned = valid & (status != "")
             stopped = replanned & (np.asarray(blocked_by, dtype=object)[ok] != "")
             replans["replans_blocked"] = _fraction(int(stopped.sum()), int(replanned.sum()))
+        if relaxation is not None:
+            slack = np.asarray(relaxation, float)[ok][valid & (status == "recovered")]
+            slack = slack[np.isfinite(slack)]
+            replans["recovery_relaxation"] = {"n": int(slack.size), **{
+                key: float(np.percentile(slack, q)) if slack.size else None
+                for key, q in (("p50", 50), ("p95", 95), ("max", 100))}}
     E, K, C = sv.shape
     names = list(state_names) if state_names is not None else [str(i) for i in range(C)]
 
@@ -313,7 +321,7 @@ def label_crude(summary):
 
 #: The keys of `montecarlo.results.store.Store.arrays` that are the array arguments of `summarize`.
 SUMMARIZE_KEYS = ("episodes_ok", "state_viol", "valid", "control_viol", "collision", "nees", "solve_ms", "status",
-                  "blocked_by")
+                  "blocked_by", "relaxation")
 
 
 def method_summary(store, method, p=None, state_names=None, confidence=0.95, scenario=None):

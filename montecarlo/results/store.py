@@ -7,7 +7,7 @@ Layout (``DIR/campaign.sqlite``, `STORE_FILENAME`; WAL journal, ``synchronous=NO
              any_control_violation, elapsed_s, mcap, rrd)          PRIMARY KEY(method, idx)
     steps(method, idx, k, t, true_state, estimate, cov, control, applied, state_margins,
           control_margins, pred_mean, pred_cov, status, solve_ms, outer_iterations,
-          inner_iterations, collision, nees, fallback, blocked_by)  PRIMARY KEY(method, idx, k)
+          inner_iterations, collision, nees, fallback, blocked_by, relaxation)  PRIMARY KEY(method, idx, k)
     weights(method, idx, log_weight, component)                   PRIMARY KEY(method, idx)
 
 * One transaction per episode (`Store.write_episode`): its episode row and all its step rows are
@@ -24,8 +24,9 @@ Layout (``DIR/campaign.sqlite``, `STORE_FILENAME`; WAL journal, ``synchronous=NO
 * ``status`` of an episode is ``"ok"`` or ``"error"`` (then ``error`` holds the traceback and the
   step rows hold the steps it completed); of a step, the planner's status or ``"fallback"``, and
   ``blocked_by`` the obstacle (``obstacle<i>``) its plan does not get past, ``""`` if none
-  (`cilqg.problem.Plan.blocked_by`).  A store made before that column gets it (NULL, read as
-  ``""``) when opened for writing.
+  (`cilqg.problem.Plan.blocked_by`), and ``relaxation`` the largest slack a ``recovered`` plan's
+  relaxed constraints were given [m] (0 otherwise; `cilqg.problem.Plan.relaxation`).  A store made
+  before these columns gets them (NULL, read as ``""`` and NaN) when opened for writing.
 * ``mcap``/``rrd`` are NULL unless the episode was recorded; then they hold the file's path
   relative to the run directory (set only once the file exists).
 * A NaN REAL (``solve_ms`` without a plan, ``nees``) is stored as NULL and read back as NaN.
@@ -74,14 +75,16 @@ CREATE TABLE IF NOT EXISTS steps (
     method TEXT, idx INTEGER, k INTEGER, t REAL, true_state BLOB, estimate BLOB, cov BLOB, control BLOB,
     applied BLOB, state_margins BLOB, control_margins BLOB, pred_mean BLOB, pred_cov BLOB, status TEXT,
     solve_ms REAL, outer_iterations INTEGER, inner_iterations INTEGER, collision INTEGER, nees REAL,
-    fallback INTEGER, blocked_by TEXT, PRIMARY KEY (method, idx, k));
+    fallback INTEGER, blocked_by TEXT, relaxation REAL, PRIMARY KEY (method, idx, k));
 """ + _WEIGHTS_SCHEMA
 
 _EPISODE_COLS = ("method", "idx", "status", "error", "steps", "any_violation", "any_collision",
                  "any_control_violation", "elapsed_s", "mcap", "rrd")
 _STEP_COLS = ("method", "idx", "k", "t", "true_state", "estimate", "cov", "control", "applied", "state_margins",
               "control_margins", "pred_mean", "pred_cov", "status", "solve_ms", "outer_iterations",
-              "inner_iterations", "collision", "nees", "fallback", "blocked_by")
+              "inner_iterations", "collision", "nees", "fallback", "blocked_by", "relaxation")
+# step columns added after the first stores were written: (name, SQL type), migrated on a writable open
+_ADDED_STEP_COLUMNS = (("blocked_by", "TEXT"), ("relaxation", "REAL"))
 _NAN2 = np.full(2, np.nan)
 _NAN22 = np.full((2, 2), np.nan)
 
@@ -129,7 +132,7 @@ def step_row(method, index, rec):
             _blob(rec.control), _blob(rec.applied), _blob(rec.state_margins), _blob(rec.control_margins),
             _blob(pm), _blob(pc), str(rec.status), _real(rec.solve_ms), int(rec.outer_iterations),
             int(rec.inner_iterations), int(bool(rec.collision)), _real(rec.nees), int(bool(rec.fallback)),
-            str(rec.blocked_by))
+            str(rec.blocked_by), _real(rec.relaxation))
 
 
 def _stack(blobs, width):
@@ -186,8 +189,9 @@ class Store:
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(_SCHEMA if create else _WEIGHTS_SCHEMA)
         columns = self._step_columns()
-        if columns and "blocked_by" not in columns:  # a store made before the column
-            self._db.execute("ALTER TABLE steps ADD COLUMN blocked_by TEXT")
+        for name, sql_type in _ADDED_STEP_COLUMNS:
+            if columns and name not in columns:  # a store made before the column
+                self._db.execute(f"ALTER TABLE steps ADD COLUMN {name} {sql_type}")
 
     def _step_columns(self):
         return {r[1] for r in self._db.execute("PRAGMA table_info(steps)")}
@@ -314,7 +318,8 @@ class Store:
     def step_rows(self, method=None):
         """Raw step rows as dicts (BLOBs as bytes), ordered by method, index and step."""
         present = self._step_columns()
-        cols = [c if c in present else f"'' AS {c}" for c in _STEP_COLS]
+        missing = {name: "NULL" if sql_type == "REAL" else "''" for name, sql_type in _ADDED_STEP_COLUMNS}
+        cols = [c if c in present else f"{missing.get(c, chr(39) * 2)} AS {c}" for c in _STEP_COLS]
         sql = f"SELECT {', '.join(cols)} FROM steps"
         cur = (self._db.execute(sql + " WHERE method = ? ORDER BY idx, k", (str(method),)) if method is not None
                else self._db.execute(sql + " ORDER BY method, idx, k"))
@@ -333,7 +338,8 @@ class Store:
           ``t (E, K)``, ``true_state (E, K, 4)``, ``control (E, K, 2)`` (commanded), ``pred_mean (E, K, 2)``,
           ``pred_cov (E, K, 2, 2)``, ``inner_iterations``/``outer_iterations (E, K)`` int,
           ``status (E, K)`` str (``""`` where not valid), ``blocked_by (E, K)`` str (``""`` where the
-          plan passes, or not valid), ``index (E,)`` int.
+          plan passes, or not valid), ``relaxation (E, K)`` (NaN where not valid or not stored),
+          ``index (E,)`` int.
 
         Entries where ``valid`` is False are False/0/NaN/"".  ``C`` comes from the stored
         margins, else from the run's ``state_names``.
@@ -345,8 +351,8 @@ class Store:
         rows = self._db.execute(
             "SELECT idx, k, t, true_state, state_margins, control_margins, pred_mean, pred_cov, status, solve_ms, "
             "outer_iterations, inner_iterations, collision, nees, control, "
-            f"{'blocked_by' if 'blocked_by' in self._step_columns() else 'NULL'} "
-            "FROM steps WHERE method = ? ORDER BY idx, k",
+            + ", ".join(name if name in self._step_columns() else "NULL" for name, _ in _ADDED_STEP_COLUMNS)
+            + " FROM steps WHERE method = ? ORDER BY idx, k",
             (m,)).fetchall()
         if rows:
             C = len(rows[0][4]) // 8
@@ -355,7 +361,7 @@ class Store:
             C = len(meta.get("state_names") or [])
         E = len(index)
         K = (max(r[1] for r in rows) + 1) if rows else 1
-        col = list(zip(*rows)) if rows else [()] * 16
+        col = list(zip(*rows)) if rows else [()] * 17
         e = np.searchsorted(index, np.array(col[0], dtype=int))
         k = np.array(col[1], dtype=int)
 
@@ -391,5 +397,7 @@ class Store:
             "control": grid(_stack(col[14], 2), (2,), np.nan, float),
             "blocked_by": grid(np.array([b or "" for b in col[15]], dtype=object) if rows else np.zeros(0, object),
                                (), "", object),
+            "relaxation": grid(np.array([np.nan if r is None else r for r in col[16]], dtype=float) if rows
+                               else np.zeros(0), (), np.nan, float),
             "index": index,
         }
