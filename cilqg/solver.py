@@ -412,6 +412,7 @@ def with_iterations(r, outer, inner):
 
 
 RECOVERY_SLACK = 1e-3  # [constraint units, m] room left inside each relaxed constraint: a strictly feasible start
+RECOVERY_INSET = 1e-5  # a control at its bound is moved inside by this fraction of the bounds' range
 
 
 @njit(cache=True)
@@ -434,7 +435,7 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
     Xr, Ur, Sr = np.empty_like(X), U.copy(), np.empty_like(Sigma)
     for k in range(N):  # the control bounds are not relaxed: the start's controls strictly inside them
         for i in range(NU):
-            inset = RECOVERY_SLACK * (u_hi[i] - u_lo[i])
+            inset = RECOVERY_INSET * (u_hi[i] - u_lo[i])
             Ur[k, i] = min(max(Ur[k, i], u_lo[i] + inset), u_hi[i] - inset)
     rollout(x0, Ur, settings.dt, settings.wheelbase, Xr)
     belief_and_constraints(Xr, Ur, belief, obstacles, settings, Sr, cons, work, timer)
