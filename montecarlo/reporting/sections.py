@@ -300,15 +300,22 @@ def section_iterations(doc, data, rel):
             rows.append((f"`{md.name}`", 0) + ("—",) * 7)
         st = md.a["status"][sel]
         stopped = md.a["blocked_by"][sel] != ""
+        slack = md.a["relaxation"][sel][st == "recovered"]
+        slack = slack[np.isfinite(slack)]
         statuses.append([f"`{md.name}`"] + [f"{int(np.sum(st == v))} ({np.mean(st == v):.1%})" if st.size else "—"
                                             for v in names]
-                        + [f"{int(stopped.sum())} ({stopped.mean():.1%})" if st.size else "—"])
+                        + [f"{int(stopped.sum())} ({stopped.mean():.1%})" if st.size else "—",
+                           f"{np.median(slack):.3f} / {np.percentile(slack, 95):.3f}" if slack.size else "—"])
     doc.table(("method", "replans", "inner mean", "inner p50", "inner p95", "inner max", "outer mean", "outer p50",
                "outer max"), rows)
     doc.p("Planner status of the replans (`fallback`: the plan was not finite or the planner raised, and the "
           "previous plan shifted by one step was applied), and the replans whose plan does not get past an "
-          "obstacle the reference passes within the horizon, whatever their status (`Plan.blocked_by`):")
-    doc.table(["method"] + [f"`{v}`" for v in names] + ["stops before an obstacle"], statuses)
+          "obstacle the reference passes within the horizon, whatever their status (`Plan.blocked_by`). "
+          "`recovered` (CILQG-CL, notes N30): no plan met every chance constraint from the belief, and the plan "
+          "applied is the optimum within the least relaxation of the ones it could not meet; its relaxation "
+          "(largest slack) in metres:")
+    doc.table(["method"] + [f"`{v}`" for v in names] + ["stops before an obstacle",
+                                                         "recovered: relaxation p50 / p95 [m]"], statuses)
 
 
 def section_calibration(doc, data, cals, p, rel):
