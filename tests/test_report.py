@@ -280,3 +280,19 @@ def test_the_fan_shows_every_obstacle_whole(campaign):
         assert len(check_obstacles_in_view(fig, len(scenario.obstacles))) == len(data) == len(METHODS)
     finally:
         pyplot().close(fig)
+
+
+def test_the_expected_violations_table_comes_from_the_stored_predictions(campaign, md_report):
+    from montecarlo.reporting.derived import predicted_risk
+    from montecarlo.reporting.data import stored_scenario
+    _, text = md_report
+    header, rows = _table_rows(text, "method | constraint | violations observed")
+    with Store(campaign) as st:
+        meta = st.run_meta()
+        static = stored_scenario(meta).problem()
+        expected = {m: predicted_risk(st.arrays(m), static.polygons, static.poly_margin) for m in st.methods()}
+    # CILQR predicts no covariance: only CILQG has rows, one per static obstacle
+    assert {r[0].strip("`") for r in rows} == {"cilqg"} and len(rows) == len(static.polygons)
+    for r in rows:
+        risk = expected["cilqg"][int(r[1].removeprefix("obstacle"))]
+        assert int(r[2]) == risk["observed"] and r[3] == f"{risk['predicted']:.1f}"

@@ -52,7 +52,7 @@ from ..files import atomic_write
 from ..recording.viewer import ScreenshotUnavailable, screenshot
 from .data import constraint_names, load_campaign, sequential_state, stored_scenario
 from .importance import section_importance
-from .derived import calibration, sequential_track, worst_episodes
+from .derived import calibration, predicted_risk, sequential_track, worst_episodes
 from .document import Doc
 from .fan import plot_fan
 from .paper import PAPER_TABLE_I
@@ -128,6 +128,9 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     tracks = {md.name: sequential_track(md, state, constraint_names(meta, md.a["state_viol"].shape[2]))
               for md in seq}
     cals = {md.name: calibration(md.a) for md in data}
+    static = scenario.problem() if scenario is not None else None
+    risks = {md.name: predicted_risk(md.a, static.polygons, static.poly_margin) if static is not None else {}
+             for md in data}
     worst = {md.name: worst_episodes(md) for md in data}
     plot_violation(data, p, dt, files["violation"])
     if seq:
@@ -154,7 +157,7 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     section_nees(doc, data, rel)
     section_solve(doc, meta, data, rel)
     section_iterations(doc, data, rel)
-    section_calibration(doc, data, cals, p, rel)
+    section_calibration(doc, data, cals, p, rel, risks, constraint_names(meta, data[0].a["state_viol"].shape[2]))
     section_worst(doc, run_dir, meta, data, worst, shots, rel)
     section_params(doc, meta, data, store_file, run_dir)
     return doc

@@ -318,8 +318,9 @@ def section_iterations(doc, data, rel):
                                                          "recovered: relaxation p50 / p95 [m]"], statuses)
 
 
-def section_calibration(doc, data, cals, p, rel):
-    """Calibration of the one-step position prediction (`montecarlo.reporting.derived.calibration`)."""
+def section_calibration(doc, data, cals, p, rel, risks=None, names=()):
+    """Calibration of the one-step position prediction (`montecarlo.reporting.derived.calibration`), and
+    the violations the plans expected against those observed (`derived.predicted_risk`)."""
     doc.h(2, SECTIONS[6])
     doc.img(rel("calibration"), "Normalized squared one-step prediction residual and its distribution")
     doc.p("At each step k the plan made at step k − 1 predicts the position as N(pred_mean_k, P_k) (its mean "
@@ -348,6 +349,22 @@ def section_calibration(doc, data, cals, p, rel):
     doc.p("The per-step band in the plot uses the smallest number of predictions per step over the methods drawn. "
           "The band of the overall mean treats all predictions as independent, which they are not within an "
           "episode — read it as a rough guide.")
+    rows = []
+    for md in data:
+        for i, r in (risks or {}).get(md.name, {}).items():
+            k = int(np.nanargmax(np.where(r["trials"] >= 0.5 * r["trials"].max(), r["observed_rate"], -1.0)))
+            rows.append((f"`{md.name}`", names[i] if i < len(names) else f"obstacle{i}", r["observed"],
+                         f"{r['predicted']:.1f}", f"{r['observed'] / r['predicted']:.2f}" if r["predicted"] > 0 else "—",
+                         k, f"{r['observed_rate'][k]:.4f} / {r['predicted_rate'][k]:.4f}"))
+    if rows:
+        doc.p("The violations the plans expected: the plan made at step k − 1 expects the margin of a static "
+              "obstacle violated at k with probability Φ((margin − φ(pred_mean_k)) / σ_k), φ the signed distance "
+              "linearized at the predicted position and σ_k² its variance under P_k. Summed over the steps, "
+              "against the violations observed: a ratio near 1 means the plans account for their risk rightly "
+              "(the rate they run at is the one they plan for), above 1 that they plan with an over-confident "
+              "belief. The step shown is the most violated one among those that at least half the episodes reach.")
+        doc.table(("method", "constraint", "violations observed", "expected by the plans", "observed / expected",
+                   "step k", "rate at k: observed / expected"), rows)
 
 
 def section_worst(doc, run_dir, meta, data, worst, shots, rel):
