@@ -110,14 +110,30 @@ def _smoothstep(x):
 def reference_frame(problem, points):
     """``(s, along, lateral)``: the reference's arc length at each of its states, and each point's
     position along it (arc length) and across it (left positive), taken at its nearest reference state."""
-    pos, heading = problem.ref[:, :2], problem.ref[:, 3]
-    tangent = np.column_stack([np.cos(heading), np.sin(heading)])
-    normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
-    points = np.atleast_2d(points)[:, :2]
-    j = np.argmin(np.linalg.norm(pos[None, :, :] - points[:, None, :], axis=2), axis=1)
-    rel = points - pos[j]
-    return s, s[j] + np.einsum("va,va->v", rel, tangent[j]), np.einsum("va,va->v", rel, normal[j])
+    points = np.ascontiguousarray(np.atleast_2d(points)[:, :2], float)
+    s, along, lateral = np.empty(problem.ref.shape[0]), np.empty(len(points)), np.empty(len(points))
+    _reference_frame(np.ascontiguousarray(problem.ref, float), points, s, along, lateral)
+    return s, along, lateral
+
+
+@njit(cache=True)
+def _reference_frame(ref, points, s, along, lateral):
+    """`reference_frame` on arrays, into ``s``, ``along``, ``lateral``."""
+    s[0] = 0.0
+    for k in range(1, ref.shape[0]):
+        dx, dy = ref[k, 0] - ref[k - 1, 0], ref[k, 1] - ref[k - 1, 1]
+        s[k] = s[k - 1] + np.sqrt(dx * dx + dy * dy)
+    for v in range(points.shape[0]):
+        j, best = 0, np.inf
+        for k in range(ref.shape[0]):  # the nearest reference state (the first of equals)
+            dx, dy = ref[k, 0] - points[v, 0], ref[k, 1] - points[v, 1]
+            d = np.sqrt(dx * dx + dy * dy)
+            if d < best:
+                j, best = k, d
+        rx, ry = points[v, 0] - ref[j, 0], points[v, 1] - ref[j, 1]
+        c, sn = np.cos(ref[j, 3]), np.sin(ref[j, 3])
+        along[v] = s[j] + (rx * c + ry * sn)
+        lateral[v] = rx * -sn + ry * c
 
 
 def detour_states(problem, i, side, clearance=DETOUR_CLEARANCE):
@@ -164,25 +180,37 @@ def detours(problem, u_lo, u_hi, z=0.0, cov_mode=COV_NONE):
     return starts
 
 
-def blocking_obstacle(problem, states):
-    """Index of the static obstacle a plan does not get past, or None: an obstacle whose margin
-    comes within ``NEAR_REFERENCE`` of the reference, which the reference passes within the
-    horizon while the plan ends in front of it or beside it, before the far end of its margin
-    (the nearest such one)."""
+def obstacle_gates(problem):
+    """``(s_end, gates)``: the reference's arc length at its last state, and ``(i, s_in, s_out)`` for
+    each static obstacle whose margin comes within ``NEAR_REFERENCE`` of the reference, the arc
+    lengths along the reference where its margin begins and ends (``s_end = None``, no gates: none)."""
     if not len(problem.polygons):
-        return None
+        return None, []
     obs = problem.obstacle_arrays()
     near = np.flatnonzero(margins_entered(np.ascontiguousarray(problem.ref[:, :2]), obs.poly_verts, obs.poly_nv,
                                           obs.poly_margin + NEAR_REFERENCE))
     if not near.size:
-        return None
-    # one projection onto the reference: the plan's end point, then the vertices of the near obstacles
-    s, along, _ = reference_frame(problem, np.vstack([states[-1:, :2]] + [problem.polygons[i] for i in near]))
-    blocked, first, v = None, np.inf, 1
+        return None, []
+    s, along, _ = reference_frame(problem, np.vstack([problem.polygons[i] for i in near]))
+    gates, v = [], 0
     for i in near:
         margin, n = float(problem.poly_margin[i]), len(problem.polygons[i])
-        s_in, s_out = along[v:v + n].min() - margin, along[v:v + n].max() + margin
+        gates.append((int(i), along[v:v + n].min() - margin, along[v:v + n].max() + margin))
         v += n
-        if along[0] < s_out and s[-1] > s_out and s_in < first:
-            blocked, first = int(i), s_in
+    return float(s[-1]), gates
+
+
+def blocking_obstacle(problem, states, gates=None):
+    """Index of the static obstacle a plan does not get past, or None: an obstacle whose margin
+    comes within ``NEAR_REFERENCE`` of the reference, which the reference passes within the
+    horizon while the plan ends in front of it or beside it, before the far end of its margin
+    (the nearest such one).  ``gates``: `obstacle_gates` of ``problem``, if already at hand."""
+    s_end, gates = obstacle_gates(problem) if gates is None else gates
+    if not gates:
+        return None
+    end = reference_frame(problem, states[-1:, :2])[1][0]
+    blocked, first = None, np.inf
+    for i, s_in, s_out in gates:
+        if end < s_out and s_end > s_out and s_in < first:
+            blocked, first = i, s_in
     return blocked

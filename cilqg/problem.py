@@ -11,7 +11,7 @@ from .belief import COV_CLOSED, COV_NONE, COV_OPEN, COV_PRIOR, Belief, covarianc
 from .chance import Obstacles, control_chance_constraint, n_state_constraints, state_constraints, tightening
 from .model import NU, NX, curvature
 from . import solver as _k
-from .guess import blocking_obstacle, detours, track
+from .guess import blocking_obstacle, detours, obstacle_gates, track
 
 
 @dataclass(frozen=True)
@@ -259,7 +259,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
               np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
     settings = {w: kernel_settings(problem, m, warm=w) for w in {warm, False}}
     compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
-
+    gates = obstacle_gates(problem)
     nc = n_state_constraints(common[4])
 
     def attempt(U_start, U_alt, from_warm):
@@ -267,7 +267,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
         relax = np.empty((N + 1, nc))
         r = _k.run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax)
-        blocked = blocking_obstacle(problem, X) if compared else None
+        blocked = blocking_obstacle(problem, X, gates) if compared else None
         key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0,
                r.status != _k.STATUS_RECOVERED, r.cost)
         return key, r, X, U, Sigma, blocked, relax
@@ -281,7 +281,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     inner = sum(run[1].inner_iterations for run in runs)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     if not compared:  # a report on the plan, not part of the solve
-        blocked = blocking_obstacle(problem, X)
+        blocked = blocking_obstacle(problem, X, gates)
     prof_dict = None
     if profile:
         prof_dict = {name: float(timer.seconds[i]) for i, name in enumerate(_k.PHASE_NAMES)}
