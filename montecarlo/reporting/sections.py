@@ -362,7 +362,9 @@ def section_calibration(doc, data, cals, p, rel, risks=None, names=()):
               "linearized at the predicted position and σ_k² its variance under P_k. Summed over the steps, "
               "against the violations observed: a ratio near 1 means the plans account for their risk rightly "
               "(the rate they run at is the one they plan for), above 1 that they plan with an over-confident "
-              "belief. The step shown is the most violated one among those that at least half the episodes reach.")
+              "belief. The step shown is the most violated one among those that at least half the episodes reach. "
+              "Violations cluster within an episode (a vehicle near a margin stays near it), so over a few hundred "
+              "episodes the ratio varies far more than a Poisson count would.")
         doc.table(("method", "constraint", "violations observed", "expected by the plans", "observed / expected",
                    "step k", "rate at k: observed / expected"), rows)
 
