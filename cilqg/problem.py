@@ -159,7 +159,7 @@ class Plan:
     starts: int = 1           # the starts Algorithm 1 ran from (more: the detours of N26, the cold starts of N29)
     barrier_cost: float = 0.0  # the constraint part of the last inner loop's objective (barrier at barrier_t,
                                # GBSP: soft penalty); cost + barrier_cost is the objective it minimized
-    relaxation: float = 0.0   # status ``recovered``: the largest slack its relaxed constraints were given [m] (notes N30)
+    relaxation: float = 0.0   # status ``recovered``: the largest slack of its relaxed constraints [m] (notes N30)
     relaxed_steps: int = 0    # and the last step with a relaxed constraint
 
     @property

@@ -46,7 +46,7 @@ class Settings(NamedTuple):
     max_line_search: int
     cov_mode: int             # belief.COV_CLOSED, COV_OPEN, COV_NONE or COV_PRIOR
     penalty: int              # barrier.BARRIER or SOFT
-    recover: int              # 1: an infeasible plan is recovered within the least relaxation (`recover`, notes N30)
+    recover: int              # 1: an infeasible plan is recovered within its least relaxation (`recover`, N30)
 
 
 class Result(NamedTuple):
@@ -83,7 +83,7 @@ class Workspace(NamedTuple):
     dgamma_dv: np.ndarray     # (nc,) the tightening's change with speed,
     obstacle_cov: np.ndarray  # (nc, 2, 2) each constraint's obstacle position covariance,
     tightened: np.ndarray     # (nc,) bool: and whether it is a chance constraint
-    relax: np.ndarray         # (N+1, nc) slack allowed on each tightened constraint (zeros: the problem as posed; notes N30)
+    relax: np.ndarray         # (N+1, nc) slack allowed on each constraint (zeros: the problem as posed; notes N30)
 
 
 class Timer(NamedTuple):

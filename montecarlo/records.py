@@ -39,7 +39,7 @@ class StepRecord:
     obstacle_mean: np.ndarray = None   # (M, N+1, 2) their predicted means given to the planner
     obstacle_cov: np.ndarray = None    # (M, N+1, 2, 2) and covariances
     blocked_by: str = ""               # the obstacle the plan does not get past (`cilqg.problem.Plan.blocked_by`)
-    relaxation: float = 0.0            # status "recovered": the relaxation's largest slack [m] (`cilqg.problem.Plan.relaxation`)
+    relaxation: float = 0.0            # status "recovered": its relaxation's largest slack [m] (`Plan.relaxation`)
 
 
 @dataclass

@@ -13,8 +13,8 @@ from scipy.stats import norm
 from ..results.sequential import confidence_band, pair_counts
 from ..results.stats import clopper_pearson
 
-__all__ = ["calibration", "predicted_risk", "polygon_distances", "episode_extremes", "worst_episodes", "per_step_band", "sequential_track",
-           "fan_selection", "solve_values", "cold_solves", "progress", "WORST_PER_METHOD"]
+__all__ = ["calibration", "predicted_risk", "polygon_distances", "episode_extremes", "worst_episodes", "per_step_band",
+           "sequential_track", "fan_selection", "solve_values", "cold_solves", "progress", "WORST_PER_METHOD"]
 
 WORST_PER_METHOD = 3         # episodes listed (and drawn) per method among the worst
 

@@ -25,7 +25,8 @@ Sections (`SECTIONS`; one row / panel per method in each), verdicts first:
    ``N(pred_mean_k, pred_cov_k)`` (made at step ``k-1``) against the true position at ``k``:
    ``d2 = r^T P^-1 r`` with ``r = true_xy_k - pred_mean_k`` is chi-square with 2 dof (mean 2) if
    the prediction is calibrated; plus the empirical / predicted variance along and across the
-   heading.
+   heading, and the violations of each static obstacle's margin the plans expected against those
+   observed (`derived.predicted_risk`).
 8. Worst episodes (``worst_margins.png``): the episodes with the largest state margin (positive =
    violated, metres), and the Rerun viewer's picture of their recordings when the episode was
    recorded and a headless screenshot can be taken (`montecarlo.recording.viewer.screenshot`).

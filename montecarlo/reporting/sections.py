@@ -353,9 +353,10 @@ def section_calibration(doc, data, cals, p, rel, risks=None, names=()):
     for md in data:
         for i, r in (risks or {}).get(md.name, {}).items():
             k = int(np.nanargmax(np.where(r["trials"] >= 0.5 * r["trials"].max(), r["observed_rate"], -1.0)))
+            ratio = f"{r['observed'] / r['predicted']:.2f}" if r["predicted"] > 0 else "—"
             rows.append((f"`{md.name}`", names[i] if i < len(names) else f"obstacle{i}", r["observed"],
-                         f"{r['predicted']:.1f}", f"{r['observed'] / r['predicted']:.2f}" if r["predicted"] > 0 else "—",
-                         k, f"{r['observed_rate'][k]:.4f} / {r['predicted_rate'][k]:.4f}"))
+                         f"{r['predicted']:.1f}", ratio, k,
+                         f"{r['observed_rate'][k]:.4f} / {r['predicted_rate'][k]:.4f}"))
     if rows:
         doc.p("The violations the plans expected: the plan made at step k − 1 expects the margin of a static "
               "obstacle violated at k with probability Φ((margin − φ(pred_mean_k)) / σ_k), φ the signed distance "

@@ -129,8 +129,8 @@ def _pct(x, digits=2):
 def format_comparison(rows):
     """A Markdown table of `compare_runs` rows."""
     head = ("| scenario | method | episodes | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
-            "| episode violation | infeasible / recovered / max-iter replans | passed obstacles | time to stop (median) "
-            "| progress speed | tracking cost | solve ms mean / p95 |")
+            "| episode violation | infeasible / recovered / max-iter replans | passed obstacles "
+            "| time to stop (median) | progress speed | tracking cost | solve ms mean / p95 |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         worst = "-" if r["worst"] is None else f"k={r['worst'][0]} {r['worst'][1]}"
