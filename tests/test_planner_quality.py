@@ -297,6 +297,31 @@ def test_a_plan_that_ends_beside_an_obstacle_has_not_got_past_it():
         assert (blocking_obstacle(problem, states) is not None) == blocked, end_x
 
 
+def test_the_projection_onto_the_reference_is_the_nearest_states_frame():
+    """`guess.reference_frame` against its definition, in numpy: the arc length along the reference
+    polyline, and each point's offset from its nearest reference state along and across that
+    state's heading."""
+    from cilqg.guess import blocking_obstacle, obstacle_gates, reference_frame
+    for name in ("two-static", "curved-static", "slalom"):
+        problem = load(name).problem()
+        pos, heading = problem.ref[:, :2], problem.ref[:, 3]
+        points = np.random.default_rng(0).uniform(pos.min(0) - 5.0, pos.max(0) + 5.0, (400, 2))
+        s, along, lateral = reference_frame(problem, points)
+        s_ref = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pos, axis=0).T))])
+        j = np.argmin(np.linalg.norm(pos[None] - points[:, None], axis=2), axis=1)
+        rel = points - pos[j]
+        t = np.column_stack([np.cos(heading[j]), np.sin(heading[j])])
+        assert np.allclose(s, s_ref, atol=1e-12)
+        assert np.allclose(along, s_ref[j] + np.sum(rel * t, axis=1), atol=1e-12)
+        assert np.allclose(lateral, rel[:, 1] * t[:, 0] - rel[:, 0] * t[:, 1], atol=1e-12)
+        # the gates `solve` finds once give the answers blocking_obstacle finds on its own
+        plan, gates = solve(problem, "cilqg"), obstacle_gates(problem)
+        for end_x in np.linspace(plan.states[0, 0], plan.states[-1, 0], 7):
+            states = plan.states.copy()
+            states[:, 0] = np.minimum(states[:, 0], end_x)
+            assert blocking_obstacle(problem, states, gates) == blocking_obstacle(problem, states)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("index", [13, 51, 54, 151])
 def test_closed_loop_cilqg_cl_does_not_crawl_to_a_stop_at_the_gap(index):
