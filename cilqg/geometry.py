@@ -63,6 +63,20 @@ def polygon_signed_distance(px, py, verts, nv, grad):
     return phi
 
 
+@njit(cache=True)
+def _distances(points, verts, phi, grad):
+    for v in range(points.shape[0]):
+        phi[v], grad[v, 0], grad[v, 1] = polygon_distance(points[v, 0], points[v, 1], verts, verts.shape[0])
+
+
+def signed_distances(points, polygon):
+    """`signed_distance` of many ``points (n, 2)`` to one polygon ``(V, 2)``: ``phi (n,)``, ``grad (n, 2)``."""
+    points = np.ascontiguousarray(np.reshape(points, (-1, 2)), dtype=float)
+    phi, grad = np.empty(len(points)), np.empty((len(points), 2))
+    _distances(points, np.ascontiguousarray(polygon, dtype=float), phi, grad)
+    return phi, grad
+
+
 def signed_distance(point, polygon):
     """numpy-facing signed distance and gradient for one polygon ``(V, 2)``."""
     verts = np.ascontiguousarray(polygon, dtype=float)

@@ -445,7 +445,7 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
             c = state_constraint_value(cons.G, cons.m, cons.gamma, k, i, x)
             if c >= 0.0:
                 relax[k, i] = c + RECOVERY_SLACK
-    r = cilqg_algorithm(x0, Ur.copy(), ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax)
+    r = cilqg_algorithm(x0, Ur, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax)
     outer, inner = result.outer_iterations + r.outer_iterations, result.inner_iterations + r.inner_iterations
     if r.status == STATUS_NUMERICAL or not r.max_constraint < 0.0:
         relax[:] = 0.0

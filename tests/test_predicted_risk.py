@@ -1,20 +1,21 @@
-"""The violations the plans expect (`montecarlo.reporting.derived.predicted_risk`), against an exact
-signed distance, an analytic case and sampled positions; and the report's table of them."""
+"""The violations the plans expect (`montecarlo.reporting.derived.predicted_risk`), against an analytic
+case and sampled positions (the report's table of them: `tests/test_report.py`)."""
 import numpy as np
 import pytest
 from scipy.stats import binom, norm
 
-from cilqg.geometry import signed_distance
-from montecarlo.reporting.derived import polygon_distances, predicted_risk
+from cilqg.geometry import signed_distance, signed_distances
+from montecarlo.reporting.derived import predicted_risk
+from scenarios.scenario import StaticObstacle
 
 BOX = np.array([[25.0, -6.0], [31.0, -6.0], [31.0, -2.0], [25.0, -2.0]])
 KITE = np.array([[0.0, 0.0], [4.0, 1.0], [3.0, 4.0], [-1.0, 2.0]])
 
 
 @pytest.mark.parametrize("poly", [BOX, KITE])
-def test_the_vectorized_signed_distance_is_the_planners(poly):
+def test_the_signed_distances_of_many_points_are_each_points(poly):
     pts = np.random.default_rng(3).uniform(poly.min(0) - 4.0, poly.max(0) + 4.0, size=(2000, 2))
-    phi, grad = polygon_distances(pts, poly)
+    phi, grad = signed_distances(pts, poly)
     exact = [signed_distance(p, poly) for p in pts]
     assert np.max(np.abs(phi - [d for d, _ in exact])) < 1e-12
     assert np.max(np.abs(grad - [g for _, g in exact])) < 1e-12
@@ -37,7 +38,7 @@ def test_a_prediction_beside_an_edge_expects_the_normal_tail_probability():
     cov = np.tile(np.diag([0.3 ** 2, 0.2 ** 2]), (E, K, 1, 1))
     viol = np.zeros((E, K, 1), bool)
     viol[0, 1:, 0] = True
-    r = predicted_risk(_arrays(mean, cov, viol), [BOX], [0.8])[0]
+    r = predicted_risk(_arrays(mean, cov, viol), [StaticObstacle(BOX, 0.8)])[0]
     assert r["predicted"] == pytest.approx(E * (K - 1) * norm.cdf(1.5))
     assert r["observed"] == K - 1
     assert list(r["trials"]) == [0, E, E, E]
@@ -53,9 +54,9 @@ def test_the_expected_violations_match_sampled_positions():
     s = rng.uniform(0.05, 0.3, (E, K))
     cov = np.einsum("ek,ab->ekab", s ** 2, np.eye(2))
     true = mean + s[..., None] * rng.standard_normal((E, K, 2))
-    phi, _ = polygon_distances(true.reshape(-1, 2), BOX)
+    phi, _ = signed_distances(true.reshape(-1, 2), BOX)
     viol = (phi < 1.2).reshape(E, K, 1)
-    r = predicted_risk(_arrays(mean, cov, viol), [BOX], [1.2])[0]
+    r = predicted_risk(_arrays(mean, cov, viol), [StaticObstacle(BOX, 1.2)])[0]
     n = E * (K - 1)
     # the edge is straight here, so the linearization is exact; the count is binomial about the expectation
     lo, hi = binom.ppf([0.0005, 0.9995], n, r["predicted"] / n)
@@ -66,4 +67,4 @@ def test_the_expected_violations_match_sampled_positions():
 def test_a_method_without_a_predicted_covariance_expects_nothing():
     E, K = 2, 3
     a = _arrays(np.full((E, K, 2), np.nan), np.full((E, K, 2, 2), np.nan), np.zeros((E, K, 1), bool))
-    assert predicted_risk(a, [BOX], [1.0]) == {}
+    assert predicted_risk(a, [StaticObstacle(BOX, 1.0)]) == {}

@@ -289,10 +289,10 @@ def test_the_expected_violations_table_comes_from_the_stored_predictions(campaig
     header, rows = _table_rows(text, "method | constraint | violations observed")
     with Store(campaign) as st:
         meta = st.run_meta()
-        static = stored_scenario(meta).problem()
-        expected = {m: predicted_risk(st.arrays(m), static.polygons, static.poly_margin) for m in st.methods()}
+        obstacles = stored_scenario(meta).obstacles
+        expected = {m: predicted_risk(st.arrays(m), obstacles) for m in st.methods()}
     # CILQR predicts no covariance: only CILQG has rows, one per static obstacle
-    assert {r[0].strip("`") for r in rows} == {"cilqg"} and len(rows) == len(static.polygons)
+    assert {r[0].strip("`") for r in rows} == {"cilqg"} and len(rows) == len(obstacles)
     for r in rows:
         risk = expected["cilqg"][int(r[1].removeprefix("obstacle"))]
         assert int(r[2]) == risk["observed"] and r[3] == f"{risk['predicted']:.1f}"

@@ -10,10 +10,12 @@ and the episodes' `progress` along the reference.
 import numpy as np
 from scipy.stats import norm
 
+from cilqg.geometry import signed_distances
+
 from ..results.sequential import confidence_band, pair_counts
 from ..results.stats import clopper_pearson
 
-__all__ = ["calibration", "predicted_risk", "polygon_distances", "episode_extremes", "worst_episodes", "per_step_band",
+__all__ = ["calibration", "predicted_risk", "episode_extremes", "worst_episodes", "per_step_band",
            "sequential_track", "fan_selection", "solve_values", "cold_solves", "progress", "WORST_PER_METHOD"]
 
 WORST_PER_METHOD = 3         # episodes listed (and drawn) per method among the worst
@@ -61,31 +63,10 @@ def calibration(a):
     return out
 
 
-def polygon_distances(points, polygon):
-    """Signed distances ``(n,)`` of ``points (n, 2)`` to the convex CCW ``polygon (V, 2)`` (negative
-    inside) and their gradients ``(n, 2)``: the vectorized `cilqg.geometry.signed_distance`."""
-    points, v = np.asarray(points, float).reshape(-1, 2), np.asarray(polygon, float)
-    edge = np.roll(v, -1, axis=0) - v                                         # (V, 2)
-    length = np.linalg.norm(edge, axis=1)
-    normal = np.column_stack([edge[:, 1], -edge[:, 0]]) / length[:, None]      # outward for CCW
-    rel = points[:, None, :] - v[None, :, :]                                  # (n, V, 2)
-    side = np.einsum("nva,va->nv", rel, normal)
-    t = np.clip(np.einsum("nva,va->nv", rel, edge) / length ** 2, 0.0, 1.0)
-    offset = rel - t[..., None] * edge[None]                                  # to the nearest point of each edge
-    dist = np.linalg.norm(offset, axis=2)
-    j = np.argmin(dist, axis=1)
-    rows = np.arange(len(points))
-    inside = np.all(side <= 0.0, axis=1)
-    phi = np.where(inside, side.max(axis=1), dist[rows, j])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        grad_out = offset[rows, j] / dist[rows, j][:, None]
-    grad = np.where(inside[:, None], normal[np.argmax(side, axis=1)], grad_out)
-    return phi, grad
-
-
-def predicted_risk(a, polygons, margins):
+def predicted_risk(a, obstacles):
     """The violations of each static obstacle's margin that the plans themselves expected, against
-    those observed (ok episodes, valid steps with a finite ``pred_cov``).
+    those observed (ok episodes, valid steps with a finite ``pred_cov``); ``obstacles``: the
+    scenario's static obstacles (``vertices``, ``margin``), in the order of the state constraints.
 
     The plan made at step ``k - 1`` predicts the position at ``k`` as ``N(pred_mean_k, P_k)``; with the
     signed distance ``phi`` linearized there, it expects the margin violated (``phi < margin``) with
@@ -105,12 +86,13 @@ def predicted_risk(a, polygons, margins):
         return {}
     e, k = np.nonzero(use)
     trials = np.bincount(k, minlength=valid.shape[1])
+    viol = np.asarray(a["state_viol"], bool)[ok][e, k]
     out = {}
-    for i, (poly, margin) in enumerate(zip(polygons, margins)):
-        phi, grad = polygon_distances(mean[e, k], poly)
+    for i, obstacle in enumerate(obstacles):
+        phi, grad = signed_distances(mean[e, k], obstacle.vertices)
         sigma = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", grad, P[e, k], grad), 1e-30))
-        prob = norm.cdf((float(margin) - phi) / sigma)
-        seen = np.asarray(a["state_viol"], bool)[ok][e, k, i]
+        prob = norm.cdf((float(obstacle.margin) - phi) / sigma)
+        seen = viol[:, i]
         with np.errstate(invalid="ignore", divide="ignore"):
             out[i] = {"observed": int(seen.sum()), "predicted": float(prob.sum()), "trials": trials,
                       "observed_rate": np.bincount(k, weights=seen, minlength=len(trials)) / trials,

@@ -129,9 +129,7 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     tracks = {md.name: sequential_track(md, state, constraint_names(meta, md.a["state_viol"].shape[2]))
               for md in seq}
     cals = {md.name: calibration(md.a) for md in data}
-    static = scenario.problem() if scenario is not None else None
-    risks = {md.name: predicted_risk(md.a, static.polygons, static.poly_margin) if static is not None else {}
-             for md in data}
+    risks = {md.name: predicted_risk(md.a, scenario.obstacles) if scenario is not None else {} for md in data}
     worst = {md.name: worst_episodes(md) for md in data}
     plot_violation(data, p, dt, files["violation"])
     if seq:

@@ -319,7 +319,7 @@ class Store:
         """Raw step rows as dicts (BLOBs as bytes), ordered by method, index and step."""
         present = self._step_columns()
         missing = {name: "NULL" if sql_type == "REAL" else "''" for name, sql_type in _ADDED_STEP_COLUMNS}
-        cols = [c if c in present else f"{missing.get(c, chr(39) * 2)} AS {c}" for c in _STEP_COLS]
+        cols = [c if c in present else f"{missing[c]} AS {c}" for c in _STEP_COLS]
         sql = f"SELECT {', '.join(cols)} FROM steps"
         cur = (self._db.execute(sql + " WHERE method = ? ORDER BY idx, k", (str(method),)) if method is not None
                else self._db.execute(sql + " ORDER BY method, idx, k"))
@@ -345,13 +345,14 @@ class Store:
         margins, else from the run's ``state_names``.
         """
         m = str(method)
+        present = self._step_columns()
         eps = self._db.execute("SELECT idx, status FROM episodes WHERE method = ? ORDER BY idx", (m,)).fetchall()
         index = np.array([r[0] for r in eps], dtype=int)
         ok = np.array([r[1] == EPISODE_OK for r in eps], dtype=bool)
         rows = self._db.execute(
             "SELECT idx, k, t, true_state, state_margins, control_margins, pred_mean, pred_cov, status, solve_ms, "
             "outer_iterations, inner_iterations, collision, nees, control, "
-            + ", ".join(name if name in self._step_columns() else "NULL" for name, _ in _ADDED_STEP_COLUMNS)
+            + ", ".join(name if name in present else "NULL" for name, _ in _ADDED_STEP_COLUMNS)
             + " FROM steps WHERE method = ? ORDER BY idx, k",
             (m,)).fetchall()
         if rows:
