@@ -11,6 +11,7 @@ from .belief import COV_CLOSED, COV_NONE, COV_OPEN, COV_PRIOR, Belief, covarianc
 from .chance import Obstacles, control_chance_constraint, n_state_constraints, state_constraints, tightening
 from .model import NU, NX, curvature
 from . import solver as _k
+from .timing import PHASE_NAMES, timer as phase_timer
 from .guess import blocking_obstacle, detours, obstacle_gates, track
 
 
@@ -243,7 +244,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     m = get_method(method) if isinstance(method, str) else method
     N = problem.horizon
     u_lo, u_hi = control_bounds(problem, m)
-    timer = _k.timer(profile)
+    timer = phase_timer(profile)
     t0 = time.perf_counter()
     x0 = np.ascontiguousarray(problem.x0, float)
     warm = warm_start is not None
@@ -284,7 +285,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         blocked = blocking_obstacle(problem, X, gates)
     prof_dict = None
     if profile:
-        prof_dict = {name: float(timer.seconds[i]) for i, name in enumerate(_k.PHASE_NAMES)}
+        prof_dict = {name: float(timer.seconds[i]) for i, name in enumerate(PHASE_NAMES)}
     return Plan(method=m.name, states=X, controls=U, cov=Sigma, status=_k.STATUS_NAMES[r.status],
                 solve_ms=solve_ms, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
                 barrier_cost=r.barrier_cost, max_constraint=r.max_constraint, barrier_t=r.barrier_t,

@@ -18,6 +18,7 @@ from scipy.stats import norm
 from cilqg import ilqr, model
 from cilqg import solver as K
 from cilqg.barrier import BARRIER, SOFT, Penalty, constraint_cost
+from cilqg.timing import timer
 from cilqg.belief import COV_CLOSED, COV_NONE, COV_OPEN, COV_PRIOR, variance_propagation
 from cilqg.chance import Obstacles, chance_constraint, control_chance_constraint, tightening
 from cilqg.geometry import signed_distance
@@ -720,7 +721,7 @@ def barrier_problem(prob, X, U, method="cilqg"):
     N, nc = prob.horizon, len(prob.polygons) + len(prob.mov_margin) + 1
     cons = Constraints(np.zeros((N + 1, nc, NX)), np.zeros((N + 1, nc)), np.zeros((N + 1, nc)), u_lo, u_hi)
     K.belief_and_constraints(X.copy(), U.copy(), kernel_belief(prob), prob.obstacle_arrays(), kernel_settings(prob, m),
-                             np.zeros((N + 1, NX, NX)), cons, K.workspace(N, nc), K.timer(False))
+                             np.zeros((N + 1, NX, NX)), cons, K.workspace(N, nc), timer(False))
     return cons
 
 

@@ -5,6 +5,7 @@ obstacle still finds a way past it, and a plan that stops before an obstacle say
 import numpy as np
 import pytest
 
+from cilqg.timing import timer
 from cilqg.problem import METHODS, solve
 from scenarios.loader import load
 
@@ -62,7 +63,7 @@ def test_an_infeasible_warm_start_recovers_and_ends_at_t_max():
     u_lo, u_hi = control_bounds(problem, m)
     zeros = np.zeros((N, 2))
     assert K.start_violation(problem.x0, zeros, kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi,
-                             kernel_settings(problem, m, warm=True), K.timer(False)) > 0.0
+                             kernel_settings(problem, m, warm=True), timer(False)) > 0.0
     plan = solve(problem, "cilqg", warm_start=zeros)
     assert plan.status == "converged" and plan.max_constraint < 0.0
     assert plan.barrier_t == problem.settings.t_max
@@ -255,7 +256,7 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
         X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
         alone = K.run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, kernel_belief(problem),
                            problem.obstacle_arrays(), u_lo, u_hi, kernel_settings(problem, m, warm=True), X, U, S,
-                           K.timer(False), np.empty((N + 1, len(problem.constraint_names()))))
+                           timer(False), np.empty((N + 1, len(problem.constraint_names()))))
         if alone.status != K.STATUS_MAX_ITER:
             continue
         found += 1

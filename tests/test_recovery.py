@@ -12,6 +12,7 @@ import pytest
 
 import cilqg.problem as P
 import cilqg.solver as K
+from cilqg.timing import timer
 from cilqg.belief import COV_PRIOR, covariance_along
 from cilqg.model import rollout
 from cilqg.solver import RECOVERY_INSET, RECOVERY_SLACK
@@ -71,7 +72,7 @@ def _recover(problem, least):
                      least.max_constraint, least.barrier_t, 0, False)
     r = K.recover(np.asarray(problem.x0, float), problem.ref, problem.Q, problem.R, P.kernel_belief(problem),
                   problem.obstacle_arrays(), u_lo, u_hi, P.kernel_settings(problem, CL, warm=True), X, U, Sigma,
-                  K.timer(False), given, relax)
+                  timer(False), given, relax)
     return r, X, U, Sigma, relax
 
 

@@ -10,7 +10,7 @@ barrier schedule, convergence tests, copies.
 import numpy as np
 
 from cilqg.problem import shift, shift_states, solve
-from cilqg.solver import PHASE_NAMES
+from cilqg.timing import PHASE_NAMES
 
 from ..loop.episode import run_episode
 from ..results.stats import replan_mix
