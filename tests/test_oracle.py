@@ -151,6 +151,7 @@ def test_optimality_prints_a_row_per_scenario_and_method(scenario_file, capsys):
     for r in rows:
         assert r["ipopt_success"] and r["holds"]
         assert r["gap_pct"] == pytest.approx(100 * (r["plan_cost"] - r["oracle_cost"]) / r["oracle_cost"])
+        assert r["oracle_kkt_stationarity"] < 1e-6 <= r["plan_kkt_stationarity"]
     rc, out, _ = run_cli(["optimality", scenario_file, "--methods", "cilqr"], capsys)
     assert rc == 0
     table = out.splitlines()

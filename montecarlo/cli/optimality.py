@@ -29,11 +29,13 @@ def run_optimality(args):
         return 0
     print("gap: the plan's tracking cost over the oracle's (IPOPT from the plan); max c: the largest tightened "
           "constraint of a plan under its own belief, by Algorithms 2-3")
-    print(f"(holds: the oracle's max c <= {HOLDS_TOL:g})")
-    print(f"{'scenario':15s} {'method':11s} {'plan cost':>9s} {'max c':>9s} {'oracle':>9s} {'gap':>8s} {'max c':>9s}"
-          f" {'holds':>5s}  IPOPT status (iterations)")
+    print(f"(holds: the oracle's max c <= {HOLDS_TOL:g}; kkt: the gradient left after the active constraints' "
+          "multipliers, relative, 0 at a local optimum)")
+    print(f"{'scenario':15s} {'method':11s} {'plan cost':>9s} {'max c':>9s} {'kkt':>8s} {'oracle':>9s} {'gap':>8s}"
+          f" {'max c':>9s} {'kkt':>8s} {'holds':>5s}  IPOPT status (iterations)")
     for r in rows:
         print(f"{r['scenario']:15s} {r['method']:11s} {r['plan_cost']:9.3f} {r['plan_max_constraint']:+9.1e} "
-              f"{r['oracle_cost']:9.3f} {r['gap_pct']:+7.2f}% {r['oracle_max_constraint']:+9.1e} "
+              f"{r['plan_kkt_stationarity']:8.1e} {r['oracle_cost']:9.3f} {r['gap_pct']:+7.2f}% "
+              f"{r['oracle_max_constraint']:+9.1e} {r['oracle_kkt_stationarity']:8.1e} "
               f"{'yes' if r['holds'] else 'NO':>5s}  {r['ipopt_status']} ({r['ipopt_iterations']})")
     return 0
