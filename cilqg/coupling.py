@@ -79,6 +79,27 @@ def _prior_gradient(P, Sm, v, theta, a, delta, dt, wheelbase, sigma_w, A1, B1, W
 
 
 @njit(cache=True)
+def position_gradient(x, k, i, Sigma, extra, G, gamma, z, obstacles, xs, g, Gp, Gm, ep, tp, out):
+    """``out = d gamma_i / d(px, py)`` at fixed ``Sigma`` (``G`` and ``gamma`` of Algorithm 3 at ``x``):
+    ``z^2 G (Sigma + Sigma_obs) (dG/dp)^T / gamma``, ``dG/dp`` a central difference of the constraint
+    gradient (`chance.state_constraints`; ``xs, g, Gp, Gm, ep, tp`` are its scratch)."""
+    for a in range(2):
+        h = FD_STEP * max(1.0, abs(x[a]))
+        xs[:] = x
+        xs[a] += h
+        state_constraints(xs, k, obstacles, g, Gp, ep, tp)
+        xs[a] -= 2.0 * h
+        state_constraints(xs, k, obstacles, g, Gm, ep, tp)
+        s = 0.0
+        for b in range(NX):
+            sb = 0.0
+            for c in range(NX):
+                sb += (Sigma[b, c] + (extra[i, b, c] if b < 2 and c < 2 else 0.0)) * G[i, c]
+            s += sb * (Gp[i, b] - Gm[i, b]) / (2.0 * h)
+        out[a] = z * z * s / gamma
+
+
+@njit(cache=True)
 def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbase, mode, z, obstacles, lam,
                         grad_x, grad_u):
     """``grad_x = dPsi/dX``, ``grad_u = dPsi/dU`` of ``Psi = sum_{k>=1,i} lam[k, i] gamma_{k,i}(X, U)``,
@@ -129,7 +150,7 @@ def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbas
     Gk, mk, gk = np.empty((nc, NX)), np.empty(nc), np.empty(nc)
     gam, dgv, extra, tight = np.empty(nc), np.empty(nc), np.empty((nc, 2, 2)), np.empty(nc, np.bool_)
     Gp, Gm, ep, tp = np.empty((nc, NX)), np.empty((nc, NX)), np.empty((nc, 2, 2)), np.empty(nc, np.bool_)
-    zero4, grad4, xs = np.zeros((NX, NX)), np.empty(4), np.empty(NX)
+    zero4, grad4, xs, pos = np.zeros((NX, NX)), np.empty(4), np.empty(NX), np.empty(2)
     psi = 0.0
     M[:] = 0.0
     for k in range(N, 0, -1):                                                    # reverse
@@ -144,20 +165,9 @@ def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbas
             for a in range(NX):
                 for b in range(NX):
                     Sk[a, b] += w * Gk[i, a] * Gk[i, b]
-            for a in range(2):                                                   # dG_i/dx_k: position only
-                h = FD_STEP * max(1.0, abs(X[k, a]))
-                xs[:] = X[k]
-                xs[a] += h
-                state_constraints(xs, k, obstacles, gk, Gp, ep, tp)
-                xs[a] -= 2.0 * h
-                state_constraints(xs, k, obstacles, gk, Gm, ep, tp)
-                s = 0.0
-                for b in range(NX):
-                    sb = 0.0
-                    for c in range(NX):
-                        sb += (Sigk[b, c] + (extra[i, b, c] if b < 2 and c < 2 else 0.0)) * Gk[i, c]
-                    s += sb * (Gp[i, b] - Gm[i, b]) / (2.0 * h)
-                grad_x[k, a] += lam[k, i] * z * z * s / gam[i]
+            position_gradient(X[k], k, i, Sigk, extra, Gk, gam[i], z, obstacles, xs, gk, Gp, Gm, ep, tp, pos)
+            grad_x[k, 0] += lam[k, i] * pos[0]
+            grad_x[k, 1] += lam[k, i] * pos[1]
         if mode != COV_PRIOR:                                                    # Sigma_k = Sigma^m_k
             M += Sk
         if updated[k]:

@@ -13,6 +13,8 @@ from .model import NU, NX, curvature
 from . import solver as _k
 from .timing import PHASE_NAMES, timer as phase_timer
 from .guess import blocking_obstacle, detours, obstacle_gates, track
+from .ilqr import plan_tracking_cost
+from .refine import run_refine
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,7 @@ class SolverSettings:
     tol_x: float = 5e-2        # outer loop: converged when the plan moved less than this [state units]
     backoff: float = 1e-3      # extra slack on each chance constraint [its units], room for the belief's change
     speed_sensitivity: bool = True  # the tightening's first-order change with speed enters the inner loop
+    refine: bool = False       # refine Algorithm 1's plan on the belief-coupled problem (cilqg.refine, notes N31)
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12
@@ -162,6 +165,7 @@ class Plan:
                                # GBSP: soft penalty); cost + barrier_cost is the objective it minimized
     relaxation: float = 0.0   # status ``recovered``: the largest slack of its relaxed constraints [m] (notes N30)
     relaxed_steps: int = 0    # and the last step with a relaxed constraint
+    refine_iterations: int = 0  # outer iterations of the belief-coupled refinement (0: not refined, notes N31)
 
     @property
     def blocked(self):
@@ -280,6 +284,15 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     relaxed = np.flatnonzero(relax.max(axis=1, initial=0.0) > 0.0)
     outer = sum(run[1].outer_iterations for run in runs)
     inner = sum(run[1].inner_iterations for run in runs)
+    cost, barrier_cost, max_c, refined = r.cost, r.barrier_cost, r.max_constraint, 0
+    if problem.settings.refine and m.penalty == BARRIER and r.max_constraint < 0.0 and not relaxed.size:
+        refined, more = run_refine(x0, X, U, Sigma, *common, settings[False])   # notes N31
+        inner += more
+        cost = plan_tracking_cost(X, U, *common[:3])
+        u_lo, u_hi = common[5:]
+        c = np.concatenate([state_margins(problem, X, Sigma, tighten=m.tighten)[1:].ravel(),
+                            (U - u_hi).ravel(), (u_lo - U).ravel()])
+        max_c, barrier_cost = float(c.max()), float(-np.log(-c).sum() / problem.settings.t_max)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     if not compared:  # a report on the plan, not part of the solve
         blocked = blocking_obstacle(problem, X, gates)
@@ -287,11 +300,12 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     if profile:
         prof_dict = {name: float(timer.seconds[i]) for i, name in enumerate(PHASE_NAMES)}
     return Plan(method=m.name, states=X, controls=U, cov=Sigma, status=_k.STATUS_NAMES[r.status],
-                solve_ms=solve_ms, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
-                barrier_cost=r.barrier_cost, max_constraint=r.max_constraint, barrier_t=r.barrier_t,
+                solve_ms=solve_ms, outer_iterations=outer, inner_iterations=inner, cost=cost,
+                barrier_cost=barrier_cost, max_constraint=max_c, barrier_t=r.barrier_t,
                 backoffs=r.backoffs, final_backoff=r.final_backoff, profile=prof_dict,
                 blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs),
-                relaxation=float(relax.max(initial=0.0)), relaxed_steps=int(relaxed[-1]) if relaxed.size else 0)
+                relaxation=float(relax.max(initial=0.0)), relaxed_steps=int(relaxed[-1]) if relaxed.size else 0,
+                refine_iterations=int(refined))
 
 
 def closed_loop_covariance(problem, states, controls):

@@ -3,7 +3,7 @@
 The loader (``scenarios.loader``) builds a validated `Scenario` from a TOML file; `Scenario.problem`
 turns it, with a belief and a time, into the planner's `cilqg.problem.Problem`.
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -121,6 +121,10 @@ class Scenario:
             elapsed = tau + (t if offsets is None else 0.0)
             cov[j] = ob.cov0[None] + elapsed[:, None, None] * ob.cov_rate[None]
         return mean, cov
+
+    def refined(self):
+        """This scenario with the belief-coupled refinement of every plan on (``[solver] refine = true``)."""
+        return replace(self, solver=replace(self.solver, refine=True))
 
     def problem(self, mean=None, cov=None, t=0.0, offsets=None):
         """The planning problem from belief ``(mean, cov)`` (default: the initial belief) at time ``t``."""

@@ -6,6 +6,7 @@ from scenarios.loader import builtin_names, load
 
 from ..errors import UsageError
 from ..names import method_names
+from .planning import REFINE_HELP
 from ..reporting.optimality import HOLDS_TOL, optimality
 
 DEFAULT_METHODS = "cilqg,cilqr"
@@ -15,12 +16,15 @@ def add_optimality_arguments(p):
     p.add_argument("scenarios", nargs="*", metavar="SCENARIO",
                    help="built-in scenario names or .toml files (default: the built-ins)")
     p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated methods (default {DEFAULT_METHODS})")
+    p.add_argument("--refine", action="store_true", help=REFINE_HELP)
     p.add_argument("--json", action="store_true", help="print a JSON list")
 
 
 def run_optimality(args):
     methods = method_names(args.methods)
     scenarios = [load(n) for n in (args.scenarios or builtin_names())]
+    if args.refine:
+        scenarios = [sc.refined() for sc in scenarios]
     if not available():
         raise UsageError(INSTALL_HINT)
     rows = [optimality(sc, m) for sc in scenarios for m in methods]

@@ -10,6 +10,8 @@ from ..names import method_names
 from ..reporting.planning import plan_summary, plot_plan
 from ..files import writable_file
 
+REFINE_HELP = "refine each plan on the belief-coupled problem (cilqg.refine, notes N31): a local optimum, slower"
+
 
 # ------------------------------------------------------------------ scenarios
 def add_scenarios_arguments(p):
@@ -48,6 +50,7 @@ def add_plan_arguments(p):
     p.add_argument("--method", default="cilqg", help=f"one of {', '.join(METHODS)} (default cilqg)")
     p.add_argument("--json", action="store_true", help="print the plan as one JSON object")
     p.add_argument("--plot", metavar="FILE.png", help="draw the plan with its p-confidence ellipses")
+    p.add_argument("--refine", action="store_true", help=REFINE_HELP)
 
 
 def run_plan(args):
@@ -55,6 +58,8 @@ def run_plan(args):
     if args.plot:
         writable_file(args.plot, "--plot")   # before the solve
     sc = load(args.scenario)
+    if args.refine:
+        sc = sc.refined()
     problem, plan, out = plan_summary(sc, method)
     if args.plot:
         plot_plan(sc, problem, {method: plan}, args.plot)
@@ -63,7 +68,8 @@ def run_plan(args):
         return 0
     v = np.asarray(out["states"])[:, 2]
     stopped = f", stops before it gets past {plan.blocked_by}" if plan.blocked else ""
-    print(f"{sc.name} / {method}: {plan.status}{stopped} in {plan.solve_ms:.2f} ms "
+    refined = f", refined in {plan.refine_iterations} iterations" if plan.refine_iterations else ""
+    print(f"{sc.name} / {method}: {plan.status}{stopped}{refined} in {plan.solve_ms:.2f} ms "
           f"({plan.outer_iterations} outer, {plan.inner_iterations} inner iterations), tracking cost {plan.cost:.3f} "
           f"(+ barrier {plan.barrier_cost:.3f})")
     print(f"  chance_margin  {out['chance_margin']:+.4f}  (<= 0: every state chance constraint holds as planned)")

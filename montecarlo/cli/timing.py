@@ -7,6 +7,7 @@ from scenarios.loader import builtin_names, load
 
 from ..errors import UsageError
 from ..names import method_names
+from .planning import REFINE_HELP
 from ..reporting.paper import PAPER_TABLE_I
 from ..reporting.timing import bench, profile, replans
 from ..results.stats import REPLAN_STATUSES
@@ -27,6 +28,7 @@ def add_bench_arguments(p):
     p.add_argument("--replans", type=int, default=None, metavar="EPISODES",
                    help="instead: the warm-started replans of EPISODES closed-loop episodes per scenario and method "
                         "(default method cilqg), next to the mean of --runs cold solves")
+    p.add_argument("--refine", action="store_true", help=REFINE_HELP)
     p.add_argument("--json", action="store_true", help="print a JSON list")
 
 
@@ -39,6 +41,8 @@ def run_bench(args):
     if not names:
         raise UsageError("--scenarios: no scenario given")
     scenarios = [load(n) for n in names]
+    if args.refine:
+        scenarios = [sc.refined() for sc in scenarios]
     compile_s = warm_up(scenarios[0].problem(), "cilqg")
     if args.replans:
         return _print_replans([replans(sc, m, args.replans, cold_runs=runs) for sc in scenarios for m in methods],
@@ -47,7 +51,8 @@ def run_bench(args):
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
-    print(f"first call (kernel load/compile, excluded): {compile_s:.2f} s; {runs} cold solves each")
+    refined = ", each plan refined (--refine)" if args.refine else ""
+    print(f"first call (kernel load/compile, excluded): {compile_s:.2f} s; {runs} cold solves each{refined}")
     print(f"{'scenario':15s} {'method':11s} {'mean':>7s} {'std':>6s} {'median':>7s} {'p95':>7s} "
           f"{'iters':>6s} {'outer':>5s}  status      paper C++ (mean/std)")
     for r in rows:

@@ -32,6 +32,7 @@ def optimality(scenario, method):
     oracle_closed_chance, _ = plan_margins(problem, SimpleNamespace(states=r.states, controls=r.controls))
     plan_kkt, oracle_kkt = kkt_residual(problem, method, plan.controls), kkt_residual(problem, method, r.controls)
     return {"scenario": scenario.name, "method": method, "plan_status": plan.status,
+            "refine_iterations": plan.refine_iterations, "plan_solve_ms": plan.solve_ms,
             "plan_cost": r.start_cost, "plan_max_constraint": r.start_max_constraint,
             "plan_closed_loop_chance_margin": closed_chance,
             "oracle_cost": r.cost, "gap_pct": 100.0 * r.gap, "oracle_max_constraint": r.max_constraint,

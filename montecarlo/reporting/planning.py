@@ -31,7 +31,7 @@ def plan_summary(scenario, method):
         "dt": scenario.dt, "status": plan.status, "blocked_by": plan.blocked_by or None, "starts": plan.starts,
         "solve_ms": plan.solve_ms,
         "outer_iterations": plan.outer_iterations, "inner_iterations": plan.inner_iterations,
-        "cost": plan.cost, "barrier_cost": plan.barrier_cost, "states": plan.states.tolist(), "controls": plan.controls.tolist(),
+        "refine_iterations": plan.refine_iterations, "cost": plan.cost, "barrier_cost": plan.barrier_cost, "states": plan.states.tolist(), "controls": plan.controls.tolist(),
         "position_cov": plan.cov[:, :2, :2].tolist(),
         "closed_loop_position_cov": cov_closed[:, :2, :2].tolist(),
         "chance_margin": chance, "control_margin": control,

@@ -35,7 +35,8 @@ def bench(scenario, method, runs):
     return {"scenario": scenario.name, "method": method, "runs": runs, "mean_ms": float(ms.mean()),
             "std_ms": float(ms.std(ddof=1)) if runs > 1 else 0.0, "median_ms": float(np.median(ms)),
             "p95_ms": float(np.percentile(ms, 95)), "iterations": float(np.mean(iters)),
-            "outer_iterations": plan.outer_iterations, "status": plan.status}
+            "outer_iterations": plan.outer_iterations, "status": plan.status,
+            "refine": bool(problem.settings.refine)}
 
 
 def profile(scenario, method, runs):
