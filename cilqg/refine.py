@@ -50,20 +50,26 @@ TOL_INNER = 1e-5      # relative cost decrease at which an inner loop stops
 
 
 @njit(cache=True)
-def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, floor, out, K1, K2, A):
+def step_scratch():
+    """The scratch arrays of `belief_step`, allocated once per caller."""
+    return (np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW)), np.empty((8, NX, NX)),
+            np.empty((NX, NW)))
+
+
+@njit(cache=True)
+def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, floor, out, K1, K2, A, scratch):
     """Algorithm 2's step from the covariance ``S`` the constraints use at step ``k`` to the next, ``out``.
 
     COV_CLOSED: prior then the update at ``v_{k+1} = v + a T``.  COV_PRIOR: ``S`` is a prior; the
     update at ``v`` comes first (not at ``first``, where ``S`` is the initial belief), then the prior.
     COV_OPEN: the prior only.  ``K1``/``K2`` receive the gains of the updates before and after the
     prior (zero where there is none), ``A`` the Jacobian.  Returns False if an update was singular.
+    ``scratch`` is `step_scratch`'s.
     """
-    A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
+    A1, B1, W1, blk, t3 = scratch
     jacobians_at(v, th, a, de, dt, wheelbase, A1, B1, W1, 0)
     A[:] = A1[0]
-    blk = np.empty((8, NX, NX))
     Sm, R, IKH, Sd, Sinv, t4, krk, Sp = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
-    t3 = np.empty((NX, NW))
     K1[:] = 0.0
     K2[:] = 0.0
     ok = True
@@ -86,10 +92,10 @@ def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, 
     K1, K2, A, M, tmp = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), \
         np.empty((NX, NX))
     Sp, Sm = np.empty((NX, NX)), np.empty((NX, NX))
-    q = np.empty(4)
+    q, scratch = np.empty(4), step_scratch()
     for k in range(U.shape[0]):
         belief_step(Sigma[k], X[k, 2], X[k, 3], U[k, 0], U[k, 1], k == 0, mode, dt, wheelbase, sigma_w, sigma_v,
-                    floor, Sp, K1, K2, A)
+                    floor, Sp, K1, K2, A, scratch)
         for i in range(NX):                               # M = (I - K2) A (I - K1)
             for j in range(NX):
                 s = 0.0
@@ -113,10 +119,10 @@ def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, 
             h = FD_STEP * max(1.0, abs(q[c]))
             q[c] += h
             belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, sigma_w, sigma_v, floor,
-                        Sp, K1, K2, tmp)
+                        Sp, K1, K2, tmp, scratch)
             q[c] -= 2.0 * h
             belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, sigma_w, sigma_v, floor,
-                        Sm, K1, K2, tmp)
+                        Sm, K1, K2, tmp, scratch)
             q[c] += h
             col = c + 2
             for n in range(NS):
