@@ -21,6 +21,7 @@ from numba import njit
 
 from .belief import COV_NONE, COV_OPEN, COV_PRIOR, kalman_prior, kalman_update_identity
 from .chance import chance_constraint, state_constraints
+from .linalg import sandwich
 from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed
 
 FD_STEP = 1e-6  # relative step of the central differences of the model's Jacobians and the constraint gradients
@@ -175,8 +176,8 @@ def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbas
             for a in range(NX):
                 for b in range(NX):
                     IKH[a, b] = (1.0 if a == b else 0.0) - K[a, b]
-            _congruence(IKH, M, P, t4)                                           # P = (I-K)^T M (I-K)
-            _congruence(K, M, krk, t4)                                           # K^T M K
+            sandwich(IKH.T, M, P, t4)                                            # P = (I-K)^T M (I-K)
+            sandwich(K.T, M, krk, t4)                                            # K^T M K
             s = 0.0
             for a in range(NX):
                 for b in range(NX):
@@ -193,22 +194,5 @@ def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbas
         grad_x[j, 3] += grad4[1]
         grad_u[j, 0] += grad4[2]
         grad_u[j, 1] += grad4[3]
-        _congruence(As[j], P, M, t4)                                             # M = A^T P A
+        sandwich(As[j].T, P, M, t4)                                              # M = A^T P A
     return psi
-
-
-@njit(cache=True, inline='always')
-def _congruence(A, P, out, tmp):
-    """``out = A^T P A`` for 4x4 blocks."""
-    for i in range(NX):
-        for j in range(NX):
-            s = 0.0
-            for c in range(NX):
-                s += P[i, c] * A[c, j]
-            tmp[i, j] = s
-    for i in range(NX):
-        for j in range(NX):
-            s = 0.0
-            for c in range(NX):
-                s += A[c, i] * tmp[c, j]
-            out[i, j] = s

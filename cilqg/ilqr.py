@@ -174,6 +174,73 @@ def state_cost_derivatives(x, k, ref, Qk, G, m, gamma, penalty, lx, lxx):
                 lxx[a, b] += d2 * ga * G[k, i, b]
 
 
+@njit(cache=True, inline='always')
+def control_cost_derivatives(U, k, Rm, u_lo, u_hi, penalty, lu, luu):
+    """``l_u``, ``l_uu`` of the stage cost at ``u_k``: the control weight and the costs of the control
+    bounds (their ``G`` is ``+-e_i``)."""
+    for a in range(NU):
+        s = 0.0
+        for b in range(NU):
+            s += 2.0 * Rm[a, b] * U[k, b]
+            luu[a, b] = 2.0 * Rm[a, b]
+        hi, lo = control_bound_values(U, k, a, u_lo, u_hi)
+        _, d1h, d2h = constraint_cost(hi, penalty)
+        _, d1l, d2l = constraint_cost(lo, penalty)
+        lu[a] = s + d1h - d1l
+        luu[a, a] += d2h + d2l
+
+
+@njit(cache=True, inline='always')
+def gains_and_value(n, k, Qx, Qxx, Qux, Qu, Quu, rho, kff, Kfb, Vx, Vxx):
+    """The gains of step ``k`` and the value function before it, from the blocks of ``Q`` for a state of
+    dimension ``n`` (`backward_pass`; the refinement's augmented state, `cilqg.refine`):
+
+        k = -(Q_uu + rho I)^-1 Q_u      K = -(Q_uu + rho I)^-1 Q_ux
+        V_x = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k
+        V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K   (symmetrized; the unregularized Q_uu, notes N14)
+
+    Returns ``(ok, dV1, dV2)``: this step's terms of the predicted cost change, and False (nothing
+    written) when ``Q_uu + rho I`` is not positive definite, which asks for more ``rho``.
+    """
+    r00, r01, r11 = Quu[0, 0] + rho, 0.5 * (Quu[0, 1] + Quu[1, 0]), Quu[1, 1] + rho
+    det = r00 * r11 - r01 * r01
+    if r00 <= 0.0 or det <= 1e-12 * max(1.0, r00 * r11):
+        return False, 0.0, 0.0
+    i00, i01, i11 = r11 / det, -r01 / det, r00 / det
+    kff[k, 0] = -(i00 * Qu[0] + i01 * Qu[1])
+    kff[k, 1] = -(i01 * Qu[0] + i11 * Qu[1])
+    for b in range(n):
+        Kfb[k, 0, b] = -(i00 * Qux[0, b] + i01 * Qux[1, b])
+        Kfb[k, 1, b] = -(i01 * Qux[0, b] + i11 * Qux[1, b])
+    dV1, dV2 = 0.0, 0.0
+    for a in range(NU):
+        dV1 += kff[k, a] * Qu[a]
+        for b in range(NU):
+            dV2 += 0.5 * kff[k, a] * Quu[a, b] * kff[k, b]
+    for a in range(n):
+        s = Qx[a]
+        for i in range(NU):
+            qk = 0.0
+            for j in range(NU):
+                qk += Quu[i, j] * kff[k, j]
+            s += Kfb[k, i, a] * (qk + Qu[i]) + Qux[i, a] * kff[k, i]
+        Vx[a] = s
+        for b in range(n):
+            s = Qxx[a, b]
+            for i in range(NU):
+                qK = 0.0
+                for j in range(NU):
+                    qK += Quu[i, j] * Kfb[k, j, b]
+                s += Kfb[k, i, a] * (qK + Qux[i, b]) + Qux[i, a] * Kfb[k, i, b]
+            Vxx[a, b] = s
+    for a in range(n):
+        for b in range(a + 1, n):
+            s = 0.5 * (Vxx[a, b] + Vxx[b, a])
+            Vxx[a, b] = s
+            Vxx[b, a] = s
+    return True, dV1, dV2
+
+
 @njit(cache=True)
 def backward_pass(X, U, A, B, ref, Qk, Rm, cons, penalty, rho, kff, Kfb):
     """Riccati recursion of `eq:backward-definition` with notes N14.
@@ -195,17 +262,7 @@ def backward_pass(X, U, A, B, ref, Qk, Rm, cons, penalty, rho, kff, Kfb):
     dV1, dV2 = 0.0, 0.0
     for k in range(N - 1, -1, -1):
         state_cost_derivatives(X[k], k, ref, Qk, G, m, gamma, penalty, lx, lxx)
-        # l_u, l_uu: control weight and the control-bound costs (their G is +-e_i)
-        for a in range(NU):
-            s = 0.0
-            for b in range(NU):
-                s += 2.0 * Rm[a, b] * U[k, b]
-                Quu[a, b] = 2.0 * Rm[a, b]
-            hi, lo = control_bound_values(U, k, a, u_lo, u_hi)
-            _, d1h, d2h = constraint_cost(hi, penalty)
-            _, d1l, d2l = constraint_cost(lo, penalty)
-            Qu[a] = s + d1h - d1l
-            Quu[a, a] += d2h + d2l
+        control_cost_derivatives(U, k, Rm, u_lo, u_hi, penalty, Qu, Quu)   # l_u, l_uu
         for a in range(NX):
             for b in range(NX):
                 s = 0.0
@@ -242,43 +299,11 @@ def backward_pass(X, U, A, B, ref, Qk, Rm, cons, penalty, rho, kff, Kfb):
                 for c in range(NX):
                     s += B[k, c, a] * VB[c, b]
                 Quu[a, b] = s
-        # (Q_uu + rho I)^-1 for the gains; a non-positive-definite block asks for more rho
-        r00, r01, r11 = Quu[0, 0] + rho, 0.5 * (Quu[0, 1] + Quu[1, 0]), Quu[1, 1] + rho
-        det = r00 * r11 - r01 * r01
-        if r00 <= 0.0 or det <= 1e-12 * max(1.0, r00 * r11):
+        ok, dv1, dv2 = gains_and_value(NX, k, Qx, Qxx, Qux, Qu, Quu, rho, kff, Kfb, Vx, Vxx)
+        if not ok:
             return False, 0.0, 0.0
-        i00, i01, i11 = r11 / det, -r01 / det, r00 / det
-        kff[k, 0] = -(i00 * Qu[0] + i01 * Qu[1])
-        kff[k, 1] = -(i01 * Qu[0] + i11 * Qu[1])
-        for b in range(NX):
-            Kfb[k, 0, b] = -(i00 * Qux[0, b] + i01 * Qux[1, b])
-            Kfb[k, 1, b] = -(i01 * Qux[0, b] + i11 * Qux[1, b])
-        for a in range(NU):
-            dV1 += kff[k, a] * Qu[a]
-            for b in range(NU):
-                dV2 += 0.5 * kff[k, a] * Quu[a, b] * kff[k, b]
-        # value function update with the unregularized Q_uu (notes N14)
-        for a in range(NX):
-            s = Qx[a]
-            for i in range(NU):
-                qk = 0.0
-                for j in range(NU):
-                    qk += Quu[i, j] * kff[k, j]
-                s += Kfb[k, i, a] * (qk + Qu[i]) + Qux[i, a] * kff[k, i]
-            Vx[a] = s
-            for b in range(NX):
-                s = Qxx[a, b]
-                for i in range(NU):
-                    qK = 0.0
-                    for j in range(NU):
-                        qK += Quu[i, j] * Kfb[k, j, b]
-                    s += Kfb[k, i, a] * (qK + Qux[i, b]) + Qux[i, a] * Kfb[k, i, b]
-                Vxx[a, b] = s
-        for a in range(NX):
-            for b in range(a + 1, NX):
-                s = 0.5 * (Vxx[a, b] + Vxx[b, a])
-                Vxx[a, b] = s
-                Vxx[b, a] = s
+        dV1 += dv1
+        dV2 += dv2
     return True, dV1, dV2
 
 

@@ -35,7 +35,8 @@ from .barrier import BARRIER
 from .belief import COV_CLOSED, COV_PRIOR, Belief, kalman_prior, kalman_update_identity, variance_propagation
 from .chance import Obstacles, chance_constraint, n_state_constraints
 from .coupling import FD_STEP, position_gradient
-from .ilqr import control_bound_values, linearize
+from .ilqr import (Constraints, control_bound_values, control_cost_derivatives, gains_and_value, linearize,
+                   max_constraint)
 from .model import NU, NW, NX, advance, jacobians_at, measurement_covariance_at_speed, rollout
 from .solver import Settings
 
@@ -249,16 +250,7 @@ def _stage_derivatives(X, Sbar, U, k, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, 
                 for b in range(NZ):
                     lzz[a, b] += d2 * ga * Ga[k, i, b]
     if k < U.shape[0]:
-        for a in range(NU):
-            s = 0.0
-            for b in range(NU):
-                s += 2.0 * Rm[a, b] * U[k, b]
-                luu[a, b] = 2.0 * Rm[a, b]
-            hi, lo = control_bound_values(U, k, a, u_lo, u_hi)
-            _, d1h, d2h = constraint_cost(hi, penalty)
-            _, d1l, d2l = constraint_cost(lo, penalty)
-            lu[a] = s + d1h - d1l
-            luu[a, a] += d2h + d2l
+        control_cost_derivatives(U, k, Rm, u_lo, u_hi, penalty, lu, luu)
 
 
 @njit(cache=True)
@@ -322,41 +314,11 @@ def _backward(X, Sbar, U, A, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, 
                 for c in range(NZ):
                     s += Fu[c, i] * VFu[c, j]
                 Quu[i, j] = s
-        r00, r01, r11 = Quu[0, 0] + rho, 0.5 * (Quu[0, 1] + Quu[1, 0]), Quu[1, 1] + rho
-        det = r00 * r11 - r01 * r01
-        if r00 <= 0.0 or det <= 1e-12 * max(1.0, r00 * r11):
+        ok, dv1, dv2 = gains_and_value(NZ, k, Qz, Qzz, Quz, Qu, Quu, rho, kff, Kfb, Vz, Vzz)
+        if not ok:
             return False, 0.0, 0.0
-        i00, i01, i11 = r11 / det, -r01 / det, r00 / det
-        kff[k, 0] = -(i00 * Qu[0] + i01 * Qu[1])
-        kff[k, 1] = -(i01 * Qu[0] + i11 * Qu[1])
-        for b in range(NZ):
-            Kfb[k, 0, b] = -(i00 * Quz[0, b] + i01 * Quz[1, b])
-            Kfb[k, 1, b] = -(i01 * Quz[0, b] + i11 * Quz[1, b])
-        for a in range(NU):
-            dV1 += kff[k, a] * Qu[a]
-            for b in range(NU):
-                dV2 += 0.5 * kff[k, a] * Quu[a, b] * kff[k, b]
-        for a in range(NZ):
-            s = Qz[a]
-            for i in range(NU):
-                qk = 0.0
-                for j in range(NU):
-                    qk += Quu[i, j] * kff[k, j]
-                s += Kfb[k, i, a] * (qk + Qu[i]) + Quz[i, a] * kff[k, i]
-            Vz[a] = s
-            for b in range(NZ):
-                s = Qzz[a, b]
-                for i in range(NU):
-                    qK = 0.0
-                    for j in range(NU):
-                        qK += Quu[i, j] * Kfb[k, j, b]
-                    s += Kfb[k, i, a] * (qK + Quz[i, b]) + Quz[i, a] * Kfb[k, i, b]
-                Vzz[a, b] = s
-        for a in range(NZ):
-            for b in range(a + 1, NZ):
-                s = 0.5 * (Vzz[a, b] + Vzz[b, a])
-                Vzz[a, b] = s
-                Vzz[b, a] = s
+        dV1 += dv1
+        dV2 += dv2
     return True, dV1, dV2
 
 
@@ -408,15 +370,7 @@ def _own_max_constraint(X, U, belief, obstacles, u_lo, u_hi, settings, backoff, 
     variance_propagation(X, U, belief.Sigma0, belief.sigma_w, belief.sigma_v, settings.meas_floor, settings.dt,
                          settings.wheelbase, settings.cov_mode, Sigma, np.empty_like(Sigma))
     augmented_constraints(X, Sigma, obstacles, settings.z, backoff, Ga, ma)
-    zero, cmax = np.zeros(NS), -np.inf
-    for k in range(1, X.shape[0]):
-        for i in range(ma.shape[1]):
-            cmax = max(cmax, _constraint(Ga, ma, k, i, X[k], zero))
-    for k in range(U.shape[0]):
-        for i in range(NU):
-            hi, lo = control_bound_values(U, k, i, u_lo, u_hi)
-            cmax = max(cmax, hi, lo)
-    return cmax
+    return max_constraint(X, U, Constraints(Ga[:, :, :NX], ma, np.zeros_like(ma), u_lo, u_hi))
 
 
 @njit(cache=True)
