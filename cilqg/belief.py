@@ -71,6 +71,12 @@ def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
     return True
 
 
+@njit(cache=True)
+def kalman_update_call(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
+    """`kalman_update_identity` called rather than inlined (one compiled copy where it is used twice)."""
+    return kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk)
+
+
 @njit(cache=True, inline='always')
 def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
     """``out = (I - K H) dSigma^p (I - K H)^T + K dR K^T`` with ``dR = 2 v Sigma_v`` (tangent of

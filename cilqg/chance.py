@@ -70,6 +70,12 @@ def state_constraints(x, k, obstacles, g, dg, extra_cov, tighten):
 
 
 @njit(cache=True)
+def state_constraints_call(x, k, obstacles, g, dg, extra_cov, tighten):
+    """`state_constraints` called rather than inlined (one compiled copy for central differences)."""
+    state_constraints(x, k, obstacles, g, dg, extra_cov, tighten)
+
+
+@njit(cache=True)
 def tightening(G, Sigma, extra_cov, z):
     """``gamma = Phi^-1(p) sqrt(G (Sigma + Sigma_obs) G^T)`` (`eq:calculate-gamma`)."""
     s = 0.0
@@ -122,6 +128,13 @@ def chance_constraint(xbar, k, Sigma, dSigma_dv, z, obstacles, G, m, gamma, dgam
             gamma[i] = z * np.sqrt(max(s, 0.0))
             if gamma[i] > 0.0:
                 dgamma_dv[i] = 0.5 * z * z * ds / gamma[i]
+
+
+@njit(cache=True)
+def chance_constraint_call(xbar, k, Sigma, dSigma_dv, z, obstacles, G, m, gamma, dgamma_dv, extra, tighten, g):
+    """`chance_constraint` called rather than inlined (one compiled copy for the kernels outside
+    Algorithm 1's loop: `cilqg.coupling`, `cilqg.refine`)."""
+    chance_constraint(xbar, k, Sigma, dSigma_dv, z, obstacles, G, m, gamma, dgamma_dv, extra, tighten, g)
 
 
 def control_chance_constraint(accel_bounds, curvature_bounds, sigma_w, z, wheelbase):

@@ -19,10 +19,10 @@ Kalman recursion).  The KKT test of plans (`cilqg.kkt`) is built on it.
 import numpy as np
 from numba import njit
 
-from .belief import COV_NONE, COV_OPEN, COV_PRIOR, kalman_prior, kalman_update_identity
-from .chance import chance_constraint, state_constraints
+from .belief import COV_NONE, COV_OPEN, COV_PRIOR, kalman_prior, kalman_update_call
+from .chance import chance_constraint_call, state_constraints_call
 from .linalg import sandwich
-from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed
+from .model import NU, NW, NX, jacobians_at, jacobians_call, measurement_covariance_at_speed
 
 FD_STEP = 1e-6  # relative step of the central differences of the model's Jacobians and the constraint gradients
 
@@ -44,7 +44,7 @@ def _pair(P, X, Y):
 def _prior_gradient(P, Sm, v, theta, a, delta, dt, wheelbase, sigma_w, A1, B1, W1, Wsw, SmAt, grad4):
     """``grad4 = d <P, A Sm A^T + W Sigma_w W^T> / d(v, theta, a, delta)`` at fixed ``Sm`` (``P`` symmetric):
     ``2 <P, dA Sm A^T> + 2 <P, dW Sigma_w W^T>``, with ``dA``, ``dW`` central differences of `eq:coefficient`."""
-    jacobians_at(v, theta, a, delta, dt, wheelbase, A1, B1, W1, 0)
+    jacobians_call(v, theta, a, delta, dt, wheelbase, A1, B1, W1, 0)
     for i in range(NX):
         for j in range(NX):
             s = 0.0
@@ -63,9 +63,9 @@ def _prior_gradient(P, Sm, v, theta, a, delta, dt, wheelbase, sigma_w, A1, B1, W
         xp, xm = x.copy(), x.copy()
         xp[q] += h
         xm[q] -= h
-        jacobians_at(xp[0], xp[1], xp[2], xp[3], dt, wheelbase, A1, B1, W1, 0)
+        jacobians_call(xp[0], xp[1], xp[2], xp[3], dt, wheelbase, A1, B1, W1, 0)
         Ap, Wp = A1[0].copy(), W1[0].copy()
-        jacobians_at(xm[0], xm[1], xm[2], xm[3], dt, wheelbase, A1, B1, W1, 0)
+        jacobians_call(xm[0], xm[1], xm[2], xm[3], dt, wheelbase, A1, B1, W1, 0)
         dA, dW = (Ap - A1[0]) / (2.0 * h), (Wp - W1[0]) / (2.0 * h)
         s = 0.0
         for i in range(NX):
@@ -88,9 +88,9 @@ def position_gradient(x, k, i, Sigma, extra, G, gamma, z, obstacles, xs, g, Gp, 
         h = FD_STEP * max(1.0, abs(x[a]))
         xs[:] = x
         xs[a] += h
-        state_constraints(xs, k, obstacles, g, Gp, ep, tp)
+        state_constraints_call(xs, k, obstacles, g, Gp, ep, tp)
         xs[a] -= 2.0 * h
-        state_constraints(xs, k, obstacles, g, Gm, ep, tp)
+        state_constraints_call(xs, k, obstacles, g, Gm, ep, tp)
         s = 0.0
         for b in range(NX):
             sb = 0.0
@@ -144,7 +144,7 @@ def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbas
         Sp_s[k + 1] = Sp
         if mode != COV_OPEN:
             measurement_covariance_at_speed(X[k + 1, 2], sigma_v, meas_floor, R)
-            updated[k + 1] = kalman_update_identity(Sp, R, Sm, Ks[k + 1], IKH, S, Sinv, t4, krk)
+            updated[k + 1] = kalman_update_call(Sp, R, Sm, Ks[k + 1], IKH, S, Sinv, t4, krk)
         if not updated[k + 1]:
             Sm[:] = Sp
         Sm_s[k + 1] = Sm
@@ -156,7 +156,7 @@ def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbas
     M[:] = 0.0
     for k in range(N, 0, -1):                                                    # reverse
         Sigk = Sp_s[k] if mode == COV_PRIOR else Sm_s[k]
-        chance_constraint(X[k], k, Sigk, zero4, z, obstacles, Gk, mk, gam, dgv, extra, tight, gk)
+        chance_constraint_call(X[k], k, Sigk, zero4, z, obstacles, Gk, mk, gam, dgv, extra, tight, gk)
         Sk[:] = 0.0
         for i in range(nc):
             if not tight[i] or gam[i] <= 0.0 or lam[k, i] == 0.0:

@@ -32,12 +32,12 @@ from numba import njit
 
 from .barrier import Penalty, constraint_cost
 from .barrier import BARRIER
-from .belief import COV_CLOSED, COV_PRIOR, Belief, kalman_prior, kalman_update_identity, variance_propagation
-from .chance import Obstacles, chance_constraint, n_state_constraints
+from .belief import COV_CLOSED, COV_PRIOR, Belief, kalman_prior, kalman_update_call, variance_propagation
+from .chance import Obstacles, chance_constraint_call, n_state_constraints
 from .coupling import FD_STEP, position_gradient
 from .ilqr import (Constraints, control_bound_values, control_cost_derivatives, gains_and_value, linearize,
                    max_constraint)
-from .model import NU, NW, NX, advance, jacobians_at, measurement_covariance_at_speed, rollout
+from .model import NU, NW, NX, advance, jacobians_call, measurement_covariance_at_speed, rollout
 from .solver import Settings
 
 NS = 10                                   # packed covariance: the upper triangle of a 4x4
@@ -68,7 +68,7 @@ def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, f
     ``scratch`` is `step_scratch`'s.
     """
     A1, B1, W1, blk, t3 = scratch
-    jacobians_at(v, th, a, de, dt, wheelbase, A1, B1, W1, 0)
+    jacobians_call(v, th, a, de, dt, wheelbase, A1, B1, W1, 0)
     A[:] = A1[0]
     Sm, R, IKH, Sd, Sinv, t4, krk, Sp = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
     K1[:] = 0.0
@@ -77,12 +77,12 @@ def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, f
     Sm[:] = S
     if mode == COV_PRIOR and not first:
         measurement_covariance_at_speed(v, sigma_v, floor, R)
-        ok = kalman_update_identity(S, R, Sm, K1, IKH, Sd, Sinv, t4, krk)
+        ok = kalman_update_call(S, R, Sm, K1, IKH, Sd, Sinv, t4, krk)
     kalman_prior(Sm, A, W1[0], sigma_w, Sp, t4, t3, krk)
     out[:] = Sp
     if mode == COV_CLOSED:
         measurement_covariance_at_speed(v + a * dt, sigma_v, floor, R)
-        ok = kalman_update_identity(Sp, R, out, K2, IKH, Sd, Sinv, t4, krk) and ok
+        ok = kalman_update_call(Sp, R, out, K2, IKH, Sd, Sinv, t4, krk) and ok
     return ok
 
 
@@ -141,7 +141,7 @@ def augmented_constraints(X, Sigma, obstacles, z, backoff, Ga, ma):
     Ga[:] = 0.0
     ma[:] = 0.0
     for k in range(1, X.shape[0]):
-        chance_constraint(X[k], k, Sigma[k], zero4, z, obstacles, G, m, gam, dgv, extra, tight, g)
+        chance_constraint_call(X[k], k, Sigma[k], zero4, z, obstacles, G, m, gam, dgv, extra, tight, g)
         for i in range(nc):
             for a in range(NX):
                 Ga[k, i, a] = G[i, a]
