@@ -2,6 +2,7 @@
 constraints against the exact ones along perturbed plans, its Riccati recursion against Algorithm 1's
 where the belief plays no part, and its plans against IPOPT's and the KKT test."""
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from cilqg.oracle import own_max_constraint, solve_oracle
 from cilqg.problem import covariance_along, solve, state_margins
 from scenarios.loader import load, loads
 
+from test_defects_input import run_cli
 from test_kkt import STATIONARY
 
 
@@ -139,3 +141,19 @@ def test_refine_is_a_solver_setting_of_the_scenario_file():
     refined = loads("\n".join(lines[:at + 1] + ["refine = true"] + lines[at + 1:]))
     assert refined.problem().settings.refine is True
     assert load("two-static").problem().settings.refine is False
+
+
+def test_the_command_line_refines_on_request(capsys):
+    """``--refine`` on ``plan`` and ``bench``: the refined plan says so and costs less; the default does not refine."""
+    rc, out, lines = run_cli(["plan", "two-static", "--json"], capsys)
+    assert rc == 0, lines
+    plain = json.loads(out)
+    rc, out, lines = run_cli(["plan", "two-static", "--refine", "--json"], capsys)
+    assert rc == 0, lines
+    refined = json.loads(out)
+    assert plain["refine_iterations"] == 0 < refined["refine_iterations"]
+    assert refined["cost"] < plain["cost"] and refined["chance_margin"] <= 0.0
+    rc, out, lines = run_cli(["bench", "--runs", "1", "--methods", "cilqr", "--scenarios", "two-static", "--refine",
+                              "--json"], capsys)
+    assert rc == 0, lines
+    assert json.loads(out)[0]["refine"] is True
