@@ -130,13 +130,6 @@ def chance_constraint(xbar, k, Sigma, dSigma_dv, z, obstacles, G, m, gamma, dgam
                 dgamma_dv[i] = 0.5 * z * z * ds / gamma[i]
 
 
-@njit(cache=True)
-def chance_constraint_call(xbar, k, Sigma, dSigma_dv, z, obstacles, G, m, gamma, dgamma_dv, extra, tighten, g):
-    """`chance_constraint` called rather than inlined (one compiled copy for the kernels outside
-    Algorithm 1's loop: `cilqg.coupling`, `cilqg.refine`)."""
-    chance_constraint(xbar, k, Sigma, dSigma_dv, z, obstacles, G, m, gamma, dgamma_dv, extra, tighten, g)
-
-
 def control_chance_constraint(accel_bounds, curvature_bounds, sigma_w, z, wheelbase):
     """Algorithm 3 for the controls (notes N11): bounds on ``u = [a, delta]``.
 

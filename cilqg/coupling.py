@@ -1,82 +1,145 @@
-"""The tightening's full first-order dependence on the plan (notes N31).
+"""The belief's first-order dependence on the plan (notes N31): Algorithm 2 linearized, the chance
+constraints exact to first order, and their gradient in every state and control.
 
-The tightening ``gamma_{k,i} = Phi^-1(p) sqrt(G_i(x_k) (Sigma_k + Sigma_obs) G_i(x_k)^T)`` depends on
-the whole nominal: ``Sigma_k`` through Algorithm 2 on every ``(x_j, u_j)``, ``j < k`` (``A``, ``W`` and
-the speed-dependent measurement noise, notes N3), and ``G_i`` on ``x_k`` itself.  A local optimum
-of the belief-coupled problem is a KKT point of it,
+The tightening ``gamma_{k,i} = Phi^-1(p) sqrt(G_i(x_k) (Sigma_k + Sigma_obs) G_i(x_k)^T)`` depends on the
+whole nominal: ``Sigma_k`` through Algorithm 2 on every ``(x_j, u_j)``, ``j < k`` (``A``, ``W`` and the
+speed-dependent measurement noise, notes N3), and ``G_i`` on ``x_k`` itself.  Algorithm 1 freezes it
+along the nominal (Algorithm 3) but for the uniform speed term of notes N17.  Here the covariance
+the constraints use, ``sigma_k`` (its upper triangle, 10 numbers), is followed as a deviation ``ds_k``::
 
-    grad J + sum_{k,i} lambda_{k,i} (grad g_{k,i} + grad gamma_{k,i}) = 0,
+    Sigma_{k+1} = Phi(Sigma_k, x_k, u_k)                          (`belief_step`: Algorithm 2's step)
+    ds_{k+1} = T_k ds_k + D_k [dx_k; du_k],   T_k ds = M_k ds M_k^T,  M_k = (I - K') A_k (I - K)
 
-while Algorithm 1's inner loop, with ``gamma`` frozen along the nominal (Algorithm 3), sees only
-``grad g`` and the uniform speed term of notes N17.  The gradient of the tightening part is the
-gradient of one scalar,
+(`linearize_belief`: the Joseph form is stationary in the gain, so only the congruence by ``M_k``
+acts on ``ds``; ``D_k`` is a central difference of ``Phi`` at fixed ``Sigma_k``), and each chance
+constraint is linear in ``(x_k, ds_k)`` (`augmented_constraints`)::
 
-    Psi(X, U) = sum_{k,i} lambda_{k,i} gamma_{k,i}(X, U)      (lambda fixed)
+    c_{k,i} = G_i x_k + m_i + gamma_{k,i} + s_{k,i} . ds_k + h_{k,i} . (p_k - p_bar_k)
+    s_{k,i} = Phi^-1(p)^2 G_i^T G_i / (2 gamma)     (packed)      h = d gamma / d p at fixed Sigma
 
-which `tightening_gradient` computes in one reverse sweep through Algorithm 2 (the adjoint of the
-Kalman recursion).  The KKT test of plans (`cilqg.kkt`) is built on it.
+The refinement (`cilqg.refine`) runs iLQR on that model; the KKT test (`cilqg.kkt`) takes the
+constraints' gradients from it (`constraint_gradient`, the adjoint of the linearized recursion).
 """
 import numpy as np
 from numba import njit
 
-from .belief import COV_NONE, COV_OPEN, COV_PRIOR, kalman_prior, kalman_update_call
-from .chance import chance_constraint_call, state_constraints_call
-from .linalg import sandwich
-from .model import NU, NW, NX, jacobians_at, jacobians_call, measurement_covariance_at_speed
+from .belief import COV_CLOSED, COV_PRIOR, covariance_along, kalman_prior, kalman_update_call
+from .chance import chance_constraint, state_constraints_call
+from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed
 
-FD_STEP = 1e-6  # relative step of the central differences of the model's Jacobians and the constraint gradients
-
-
-@njit(cache=True, inline='always')
-def _pair(P, X, Y):
-    """``<P, X Y^T> = sum_ab P_ab (X Y^T)_ab`` for ``X (4, n)``, ``Y (4, n)``."""
-    s = 0.0
-    for a in range(NX):
-        for b in range(NX):
-            xy = 0.0
-            for c in range(X.shape[1]):
-                xy += X[a, c] * Y[b, c]
-            s += P[a, b] * xy
-    return s
+NS = 10                                   # packed covariance: the upper triangle of a 4x4
+NZ = NX + NS                              # the state augmented with it
+PI = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 3])
+PJ = np.array([0, 1, 2, 3, 1, 2, 3, 2, 3, 3])
+FD_STEP = 1e-6  # relative step of the central differences of Algorithm 2's step and the constraint gradients
 
 
 @njit(cache=True)
-def _prior_gradient(P, Sm, v, theta, a, delta, dt, wheelbase, sigma_w, A1, B1, W1, Wsw, SmAt, grad4):
-    """``grad4 = d <P, A Sm A^T + W Sigma_w W^T> / d(v, theta, a, delta)`` at fixed ``Sm`` (``P`` symmetric):
-    ``2 <P, dA Sm A^T> + 2 <P, dW Sigma_w W^T>``, with ``dA``, ``dW`` central differences of `eq:coefficient`."""
-    jacobians_call(v, theta, a, delta, dt, wheelbase, A1, B1, W1, 0)
-    for i in range(NX):
-        for j in range(NX):
-            s = 0.0
-            for c in range(NX):
-                s += Sm[i, c] * A1[0, j, c]
-            SmAt[i, j] = s                      # Sm A^T
-        for j in range(NW):
-            s = 0.0
-            for c in range(NW):
-                s += W1[0, i, c] * sigma_w[c, j]
-            Wsw[i, j] = s                       # W Sigma_w
-    A0, W0 = A1[0].copy(), W1[0].copy()
-    x = np.array([v, theta, a, delta])
-    for q in range(4):
-        h = FD_STEP * max(1.0, abs(x[q]))
-        xp, xm = x.copy(), x.copy()
-        xp[q] += h
-        xm[q] -= h
-        jacobians_call(xp[0], xp[1], xp[2], xp[3], dt, wheelbase, A1, B1, W1, 0)
-        Ap, Wp = A1[0].copy(), W1[0].copy()
-        jacobians_call(xm[0], xm[1], xm[2], xm[3], dt, wheelbase, A1, B1, W1, 0)
-        dA, dW = (Ap - A1[0]) / (2.0 * h), (Wp - W1[0]) / (2.0 * h)
-        s = 0.0
+def step_scratch():
+    """The scratch arrays of `belief_step`, allocated once per caller."""
+    return (np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW)), np.empty((8, NX, NX)),
+            np.empty((NX, NW)))
+
+
+@njit(cache=True)
+def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, floor, out, K1, K2, A, scratch):
+    """Algorithm 2's step from the covariance ``S`` the constraints use at step ``k`` to the next, ``out``.
+
+    COV_CLOSED: prior then the update at ``v_{k+1} = v + a T``.  COV_PRIOR: ``S`` is a prior; the
+    update at ``v`` comes first (not at ``first``, where ``S`` is the initial belief), then the prior.
+    COV_OPEN: the prior only.  ``K1``/``K2`` receive the gains of the updates before and after the
+    prior (zero where there is none), ``A`` the Jacobian.  Returns False if an update was singular.
+    ``scratch`` is `step_scratch`'s.
+    """
+    A1, B1, W1, blk, t3 = scratch
+    jacobians_at(v, th, a, de, dt, wheelbase, A1, B1, W1, 0)
+    A[:] = A1[0]
+    Sm, R, IKH, Sd, Sinv, t4, krk, Sp = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
+    K1[:] = 0.0
+    K2[:] = 0.0
+    ok = True
+    Sm[:] = S
+    if mode == COV_PRIOR and not first:
+        measurement_covariance_at_speed(v, sigma_v, floor, R)
+        ok = kalman_update_call(S, R, Sm, K1, IKH, Sd, Sinv, t4, krk)
+    kalman_prior(Sm, A, W1[0], sigma_w, Sp, t4, t3, krk)
+    out[:] = Sp
+    if mode == COV_CLOSED:
+        measurement_covariance_at_speed(v + a * dt, sigma_v, floor, R)
+        ok = kalman_update_call(Sp, R, out, K2, IKH, Sd, Sinv, t4, krk) and ok
+    return ok
+
+
+@njit(cache=True)
+def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, T, D):
+    """``T[k]`` ``(10, 10)`` and ``D[k]`` ``(10, 6)`` of ``ds_{k+1} = T_k ds_k + D_k [dx_k; du_k]`` along the
+    nominal ``(X, U)`` with its covariances ``Sigma`` (Algorithm 2 in ``mode``)."""
+    K1, K2, A, M, tmp = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), \
+        np.empty((NX, NX))
+    Sp, Sm = np.empty((NX, NX)), np.empty((NX, NX))
+    q, scratch = np.empty(4), step_scratch()
+    for k in range(U.shape[0]):
+        belief_step(Sigma[k], X[k, 2], X[k, 3], U[k, 0], U[k, 1], k == 0, mode, dt, wheelbase, sigma_w, sigma_v,
+                    floor, Sp, K1, K2, A, scratch)
+        for i in range(NX):                               # M = (I - K2) A (I - K1)
+            for j in range(NX):
+                s = 0.0
+                for c in range(NX):
+                    s += A[i, c] * ((1.0 if c == j else 0.0) - K1[c, j])
+                tmp[i, j] = s
         for i in range(NX):
             for j in range(NX):
-                t = 0.0
+                s = 0.0
                 for c in range(NX):
-                    t += dA[i, c] * SmAt[c, j]
-                s += P[i, j] * t
-        grad4[q] = 2.0 * s + 2.0 * _pair(P, dW, Wsw)
-    A1[0] = A0
-    W1[0] = W0
+                    s += ((1.0 if i == c else 0.0) - K2[i, c]) * tmp[c, j]
+                M[i, j] = s
+        for n in range(NS):                               # T ds = pack(M unpack(ds) M^T)
+            a_, b_ = PI[n], PJ[n]
+            for mm in range(NS):
+                i, j = PI[mm], PJ[mm]
+                T[k, n, mm] = M[a_, i] * M[b_, j] + (M[a_, j] * M[b_, i] if i != j else 0.0)
+        D[k] = 0.0
+        q[0], q[1], q[2], q[3] = X[k, 2], X[k, 3], U[k, 0], U[k, 1]
+        for c in range(4):                                # columns v, theta (states 2, 3), a, delta (controls)
+            h = FD_STEP * max(1.0, abs(q[c]))
+            q[c] += h
+            belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, sigma_w, sigma_v, floor,
+                        Sp, K1, K2, tmp, scratch)
+            q[c] -= 2.0 * h
+            belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, sigma_w, sigma_v, floor,
+                        Sm, K1, K2, tmp, scratch)
+            q[c] += h
+            col = c + 2
+            for n in range(NS):
+                D[k, n, col] = (Sp[PI[n], PJ[n]] - Sm[PI[n], PJ[n]]) / (2.0 * h)
+
+
+@njit(cache=True)
+def augmented_constraints(X, Sigma, obstacles, z, backoff, Ga, ma):
+    """The state constraints of the refinement: ``c = Ga[k, i] . (x_k, ds_k) + ma[k, i] <= 0`` at ``k = 1..N``."""
+    nc = Ga.shape[1]
+    G, m, g, gam, dgv = np.empty((nc, NX)), np.empty(nc), np.empty(nc), np.empty(nc), np.empty(nc)
+    extra, tight, zero4 = np.empty((nc, 2, 2)), np.empty(nc, np.bool_), np.zeros((NX, NX))
+    xs, Gp, Gm, ep, tp, pos = np.empty(NX), np.empty((nc, NX)), np.empty((nc, NX)), np.empty((nc, 2, 2)), \
+        np.empty(nc, np.bool_), np.empty(2)
+    Ga[:] = 0.0
+    ma[:] = 0.0
+    for k in range(1, X.shape[0]):
+        chance_constraint(X[k], k, Sigma[k], zero4, z, obstacles, G, m, gam, dgv, extra, tight, g)
+        for i in range(nc):
+            for a in range(NX):
+                Ga[k, i, a] = G[i, a]
+            ma[k, i] = m[i] + gam[i]
+            if not tight[i] or gam[i] <= 0.0:
+                continue
+            ma[k, i] += backoff
+            position_gradient(X[k], k, i, Sigma[k], extra, G, gam[i], z, obstacles, xs, g, Gp, Gm, ep, tp, pos)
+            for a in range(2):
+                Ga[k, i, a] += pos[a]
+                ma[k, i] -= pos[a] * X[k, a]
+            w = z * z / (2.0 * gam[i])
+            for n in range(NS):
+                Ga[k, i, NX + n] = w * G[i, PI[n]] * G[i, PJ[n]] * (1.0 if PI[n] == PJ[n] else 2.0)
 
 
 @njit(cache=True)
@@ -101,98 +164,59 @@ def position_gradient(x, k, i, Sigma, extra, G, gamma, z, obstacles, xs, g, Gp, 
 
 
 @njit(cache=True)
-def tightening_gradient(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbase, mode, z, obstacles, lam,
-                        grad_x, grad_u):
-    """``grad_x = dPsi/dX``, ``grad_u = dPsi/dU`` of ``Psi = sum_{k>=1,i} lam[k, i] gamma_{k,i}(X, U)``,
-    ``gamma`` of Algorithm 3 with ``Sigma_k`` of Algorithm 2 in covariance ``mode`` along ``(X, U)``
-    taken as independent arguments (``X`` need not be the rollout of ``U``).  Returns ``Psi``.
+def constraint_gradient(Ga, T, D, lam, grad_x, grad_u):
+    """``grad_x = dPsi/dX``, ``grad_u = dPsi/dU`` of ``Psi = sum_{k>=1,i} lam[k, i] c_{k,i}``, the chance
+    constraints of `augmented_constraints` with ``ds`` of `linearize_belief`: one reverse sweep of the
+    linearized Algorithm 2 (``a`` the adjoint of ``ds_k``)::
 
-    Forward: Algorithm 2, keeping ``A_k``, ``K_k``, ``Sigma^m_k``.  Reverse, with ``S_k = dPsi/dSigma_k
-    = sum_i lam z^2 G_i^T G_i / (2 gamma)``, ``M`` the adjoint of ``Sigma^m_k`` and ``P`` of ``Sigma^p_k``::
+        grad_x[k] += sum_i lam G_i + h_i        a += sum_i lam s_i
+        [grad_x[k-1]; grad_u[k-1]] += D_{k-1}^T a        a <- T_{k-1}^T a
 
-        M <- M + S_k                                  (COV_CLOSED: Sigma_k = Sigma^m_k)
-        P = (I - K)^T M (I - K),  dPsi/dv_k += 2 v_k <K^T M K, Sigma_v>   (eq:KF_measurement, R = v^2 Sigma_v + floor I;
-                                                       the Joseph form is stationary in K at the optimal gain)
-        P <- P + S_k                                  (COV_PRIOR: Sigma_k = Sigma^p_k;  COV_OPEN: P = M)
-        dPsi/d(v, theta, a, delta)_{k-1} += 2 <P, dA Sigma^m A^T> + 2 <P, dW Sigma_w W^T>   (eq:KF_prior)
-        M = A_{k-1}^T P A_{k-1}
-
-    and the geometric part ``dgamma/dx_k = z^2 G (Sigma_k + Sigma_obs) (dG/dx_k)^T / gamma`` (a central
-    difference of the constraint gradient in the position).
+    ``D`` takes the next speed as ``v_k + a_k T`` (the model's), so these are derivatives along
+    rollouts: `kkt.reduced_gradient` of them is the constraints' gradient in the controls.
     """
-    N = U.shape[0]
-    nc = lam.shape[1]
+    N = T.shape[0]
     grad_x[:] = 0.0
     grad_u[:] = 0.0
-    if mode == COV_NONE or z == 0.0:
-        return 0.0
-    A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
-    As, Ks, Sm_s, Sp_s = np.empty((N, NX, NX)), np.empty((N + 1, NX, NX)), np.empty((N + 1, NX, NX)), \
-        np.empty((N + 1, NX, NX))
-    updated = np.zeros(N + 1, np.bool_)
-    blk = np.empty((10, NX, NX))
-    R, IKH, S, Sinv, t4, krk, M, P, Sk, SmAt = (blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7],
-                                                blk[8], blk[9])
-    nblk = np.empty((2, NX, NW))
-    t3, wsw_scratch = nblk[0], nblk[1]
-    wsw, Sp, Sm = np.empty((NX, NX)), np.empty((NX, NX)), Sigma0.copy()
-    Sm_s[0] = Sm
-    for k in range(N):                                                           # forward: Algorithm 2
-        jacobians_at(X[k, 2], X[k, 3], U[k, 0], U[k, 1], dt, wheelbase, A1, B1, W1, 0)
-        As[k] = A1[0]
-        kalman_prior(Sm, A1[0], W1[0], sigma_w, Sp, t4, t3, wsw)
-        Sp_s[k + 1] = Sp
-        if mode != COV_OPEN:
-            measurement_covariance_at_speed(X[k + 1, 2], sigma_v, meas_floor, R)
-            updated[k + 1] = kalman_update_call(Sp, R, Sm, Ks[k + 1], IKH, S, Sinv, t4, krk)
-        if not updated[k + 1]:
-            Sm[:] = Sp
-        Sm_s[k + 1] = Sm
-    Gk, mk, gk = np.empty((nc, NX)), np.empty(nc), np.empty(nc)
-    gam, dgv, extra, tight = np.empty(nc), np.empty(nc), np.empty((nc, 2, 2)), np.empty(nc, np.bool_)
-    Gp, Gm, ep, tp = np.empty((nc, NX)), np.empty((nc, NX)), np.empty((nc, 2, 2)), np.empty(nc, np.bool_)
-    zero4, grad4, xs, pos = np.zeros((NX, NX)), np.empty(4), np.empty(NX), np.empty(2)
-    psi = 0.0
-    M[:] = 0.0
-    for k in range(N, 0, -1):                                                    # reverse
-        Sigk = Sp_s[k] if mode == COV_PRIOR else Sm_s[k]
-        chance_constraint_call(X[k], k, Sigk, zero4, z, obstacles, Gk, mk, gam, dgv, extra, tight, gk)
-        Sk[:] = 0.0
-        for i in range(nc):
-            if not tight[i] or gam[i] <= 0.0 or lam[k, i] == 0.0:
+    adj, nxt = np.zeros(NS), np.empty(NS)
+    for k in range(N, 0, -1):
+        for i in range(lam.shape[1]):
+            w = lam[k, i]
+            if w == 0.0:
                 continue
-            psi += lam[k, i] * gam[i]
-            w = lam[k, i] * z * z / (2.0 * gam[i])
             for a in range(NX):
-                for b in range(NX):
-                    Sk[a, b] += w * Gk[i, a] * Gk[i, b]
-            position_gradient(X[k], k, i, Sigk, extra, Gk, gam[i], z, obstacles, xs, gk, Gp, Gm, ep, tp, pos)
-            grad_x[k, 0] += lam[k, i] * pos[0]
-            grad_x[k, 1] += lam[k, i] * pos[1]
-        if mode != COV_PRIOR:                                                    # Sigma_k = Sigma^m_k
-            M += Sk
-        if updated[k]:
-            K = Ks[k]
-            for a in range(NX):
-                for b in range(NX):
-                    IKH[a, b] = (1.0 if a == b else 0.0) - K[a, b]
-            sandwich(IKH.T, M, P, t4)                                            # P = (I-K)^T M (I-K)
-            sandwich(K.T, M, krk, t4)                                            # K^T M K
+                grad_x[k, a] += w * Ga[k, i, a]
+            for n in range(NS):
+                adj[n] += w * Ga[k, i, NX + n]
+        for c in range(NX + NU):
             s = 0.0
-            for a in range(NX):
-                for b in range(NX):
-                    s += krk[a, b] * sigma_v[a, b]
-            grad_x[k, 2] += 2.0 * X[k, 2] * s
-        else:
-            P[:] = M
-        if mode == COV_PRIOR:
-            P += Sk
-        j = k - 1
-        _prior_gradient(P, Sm_s[j], X[j, 2], X[j, 3], U[j, 0], U[j, 1], dt, wheelbase, sigma_w, A1, B1, W1,
-                        wsw_scratch, SmAt, grad4)
-        grad_x[j, 2] += grad4[0]
-        grad_x[j, 3] += grad4[1]
-        grad_u[j, 0] += grad4[2]
-        grad_u[j, 1] += grad4[3]
-        sandwich(As[j].T, P, M, t4)                                              # M = A^T P A
-    return psi
+            for n in range(NS):
+                s += D[k - 1, n, c] * adj[n]
+            if c < NX:
+                grad_x[k - 1, c] += s
+            else:
+                grad_u[k - 1, c - NX] += s
+        for m in range(NS):
+            s = 0.0
+            for n in range(NS):
+                s += T[k - 1, n, m] * adj[n]
+            nxt[m] = s
+        adj[:] = nxt
+
+
+def first_order_model(problem, X, U, mode, z):
+    """The first-order model of `problem` (a `cilqg.problem.Problem`) along the plan ``(X, U)``, with
+    the belief of covariance ``mode`` and tightening factor ``z`` (0: none): ``(Sigma, T, D, Ga, ma)``,
+    Algorithm 2 (`belief.covariance_along`), its linearization (`linearize_belief`; zeros without a
+    tightening) and the constraints (`augmented_constraints`, no back-off)."""
+    N, nc = U.shape[0], len(problem.constraint_names())
+    X, U = np.ascontiguousarray(X, float), np.ascontiguousarray(U, float)
+    Sigma = covariance_along(problem, X, U, mode)
+    T, D = np.zeros((N, NS, NS)), np.zeros((N, NS, NX + NU))
+    if z > 0.0:
+        linearize_belief(X, U, Sigma, mode, float(problem.dt), float(problem.wheelbase),
+                         np.ascontiguousarray(problem.sigma_w, float), np.ascontiguousarray(problem.sigma_v, float),
+                         float(problem.meas_floor), T, D)
+    Ga, ma = np.empty((N + 1, nc, NZ)), np.empty((N + 1, nc))
+    augmented_constraints(X, Sigma, problem.obstacle_arrays(), float(z), 0.0, Ga, ma)
+    return Sigma, T, D, Ga, ma

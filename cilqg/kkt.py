@@ -12,9 +12,10 @@ such that the reduced gradient of the Lagrangian vanishes,
 
 `kkt_residual` takes the constraints within ``active`` of their bound, finds the multipliers by
 non-negative least squares (scipy's ``nnls``) and reports what is left of the gradient.  The
-gradients are exact: the tightening's through `coupling.tightening_gradient` (the adjoint of
-Algorithm 2), then every one through the dynamics by the adjoint of the rollout.  It uses no
-barrier parameter and no quantity of Algorithm 1, so it judges a plan from any solver alike.
+gradients are exact: each constraint's through the linearized Algorithm 2
+(`coupling.constraint_gradient`), then through the dynamics by the adjoint of the rollout
+(`reduced_gradient`).  It uses no barrier parameter and no quantity of Algorithm 1, so it judges a
+plan from any solver alike.
 
 The stationarity is relative to ``1 + ||grad J||``.  A gradient can be left where the cost is steep
 and yet little is to be gained: an interior-point plan a little inside a bound that is not active at
@@ -26,13 +27,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import nnls
 
-from .chance import state_constraints
-from .coupling import tightening_gradient
+from .coupling import constraint_gradient, first_order_model
 from .model import NU, NX, jacobians, rollout
-from .problem import control_bounds, get_method, kernel_belief, state_margins
-from .belief import covariance_along
+from .problem import control_bounds, get_method
 
-__all__ = ["KKTResult", "kkt_residual"]
+__all__ = ["KKTResult", "kkt_residual", "reduced_gradient"]
 
 
 @dataclass
@@ -47,7 +46,7 @@ class KKTResult:
     residual: np.ndarray    # (N, 2) grad J + sum lambda grad c
 
 
-def _reduce(A, B, gx, gu):
+def reduced_gradient(A, B, gx, gu):
     """The total derivative ``dF/dU`` (``(N, 2)``) of ``F(X(U), U)`` from its partial derivatives
     ``gx = dF/dX`` (``(N+1, 4)``) and ``gu = dF/dU``: the adjoint of the rollout, ``p_N = gx_N``,
     ``dF/du_k = gu_k + B_k^T p_{k+1}``, ``p_k = gx_k + A_k^T p_{k+1}`` (``x_0`` is given)."""
@@ -71,32 +70,23 @@ def kkt_residual(problem, method, controls, active=1e-2):
     N = U.shape[0]
     X = np.empty((N + 1, NX))
     rollout(np.ascontiguousarray(problem.x0, float), U, float(problem.dt), float(problem.wheelbase), X)
-    Sigma = covariance_along(problem, X, U, m.covariance)
     jac = [jacobians(X[k], U[k], dt=problem.dt, wheelbase=problem.wheelbase) for k in range(N)]
     A, B = np.array([j[0] for j in jac]), np.array([j[1] for j in jac])
     gx = np.zeros((N + 1, NX))
     for k in range(N + 1):
         gx[k] = 2.0 * problem.Q[k] @ (X[k] - problem.ref[k])
-    grad_J = _reduce(A, B, gx, 2.0 * U @ problem.R.T)
+    grad_J = reduced_gradient(A, B, gx, 2.0 * U @ problem.R.T)
 
-    c = state_margins(problem, X, Sigma, tighten=m.tighten)
-    obstacles, belief = problem.obstacle_arrays(), kernel_belief(problem)
-    nc = c.shape[1]
-    g, dg, extra, tight = np.empty(nc), np.empty((nc, NX)), np.empty((nc, 2, 2)), np.empty(nc, bool)
-    z = float(problem.z) if m.tighten else 0.0
+    nc = len(problem.constraint_names())
+    _, T, D, Ga, ma = first_order_model(problem, X, U, m.covariance, float(problem.z) if m.tighten else 0.0)
+    c = np.einsum("kia,ka->ki", Ga[:, :, :NX], X) + ma      # Algorithm 3's values along the plan
     rows, worst = [], float(c[1:].max())
-    for k in range(1, N + 1):
-        state_constraints(X[k], k, obstacles, g, dg, extra, tight)
-        for i in np.flatnonzero(c[k] >= -active):
-            px, pu = np.zeros((N + 1, NX)), np.zeros((N, NU))
-            if tight[i] and z > 0.0:
-                lam = np.zeros((N + 1, nc))
-                lam[k, i] = 1.0
-                tightening_gradient(X, U, belief.Sigma0, belief.sigma_w, belief.sigma_v, float(problem.meas_floor),
-                                    float(problem.dt), float(problem.wheelbase), m.covariance, z, obstacles, lam,
-                                    px, pu)
-            px[k] += dg[i]
-            rows.append(_reduce(A, B, px, pu).ravel())
+    px, pu, one = np.empty((N + 1, NX)), np.empty((N, NU)), np.zeros((N + 1, nc))
+    for k, i in zip(*np.nonzero(c[1:] >= -active)):
+        one[k + 1, i] = 1.0
+        constraint_gradient(Ga, T, D, one, px, pu)
+        one[k + 1, i] = 0.0
+        rows.append(reduced_gradient(A, B, px, pu).ravel())
     u_lo, u_hi = control_bounds(problem, m)
     for k in range(N):
         for i in range(NU):

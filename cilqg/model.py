@@ -135,13 +135,6 @@ def jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j):
 
 
 @njit(cache=True)
-def jacobians_call(v, theta, a, delta, dt, wheelbase, A, B, W, j):
-    """`jacobians_at` called rather than inlined: one compiled copy for the loops that evaluate it
-    many times over (the central differences of `cilqg.coupling` and `cilqg.refine`)."""
-    jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j)
-
-
-@njit(cache=True)
 def dynamics_jacobians(x, u, dt, wheelbase, A, B, W):
     """``A = df/dx``, ``B = df/du``, ``W = df/dw`` at ``w = 0`` (`eq:coefficient`): `jacobians_at`
     for one state."""

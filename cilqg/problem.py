@@ -289,7 +289,6 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         refined, more = run_refine(x0, X, U, Sigma, *common, settings[False])   # notes N31
         inner += more
         cost = plan_tracking_cost(X, U, *common[:3])
-        u_lo, u_hi = common[5:]
         c = np.concatenate([state_margins(problem, X, Sigma, tighten=m.tighten)[1:].ravel(),
                             (U - u_hi).ravel(), (u_lo - U).ravel()])
         max_c, barrier_cost = float(c.max()), float(-np.log(-c).sum() / problem.settings.t_max)

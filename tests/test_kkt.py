@@ -1,15 +1,16 @@
-"""The adjoint of Algorithm 2 (`cilqg.coupling`) against finite differences of Algorithms 2-3, and the
-KKT test of plans (`cilqg.kkt`) against IPOPT's solutions: they pass it, and the plans Algorithm 1
-returns for the tightened problem today do not (notes N31)."""
+"""The gradient of the chance constraints through the linearized Algorithm 2 (`cilqg.coupling`)
+against finite differences of Algorithms 2-3 along rollouts, and the KKT test of plans
+(`cilqg.kkt`) against IPOPT's solutions: they pass it, and the plans Algorithm 1 returns for the
+tightened problem today do not (notes N31)."""
 import numpy as np
 import pytest
 
-from cilqg.belief import COV_CLOSED, COV_OPEN, COV_PRIOR, variance_propagation
-from cilqg.chance import chance_constraint
-from cilqg.coupling import tightening_gradient
-from cilqg.kkt import kkt_residual
+from cilqg import coupling, model
+from cilqg.belief import COV_CLOSED, COV_OPEN, COV_PRIOR
+from cilqg.kkt import kkt_residual, reduced_gradient
+from cilqg.model import rollout
 from cilqg.oracle import solve_oracle
-from cilqg.problem import kernel_belief, solve
+from cilqg.problem import covariance_along, solve, state_margins
 from scenarios.loader import load
 
 STATIONARY = 1e-2  # kkt_residual's stationarity below which a plan counts as a KKT point here
@@ -20,57 +21,45 @@ def problems():
     return {name: load(name).problem() for name in ("two-static", "dynamic")}
 
 
-def _psi(problem, X, U, lam, mode):
-    """``sum lam[k, i] gamma_{k,i}`` straight from Algorithms 2 and 3 (`variance_propagation`, `chance_constraint`)."""
-    b, obstacles = kernel_belief(problem), problem.obstacle_arrays()
-    N, nc = U.shape[0], lam.shape[1]
-    S, dS = np.empty((N + 1, 4, 4)), np.empty((N + 1, 4, 4))
-    variance_propagation(X, U, b.Sigma0, b.sigma_w, b.sigma_v, problem.meas_floor, problem.dt, problem.wheelbase,
-                         mode, S, dS)
-    G, m, g, gam, dg = np.empty((nc, 4)), np.empty(nc), np.empty(nc), np.empty(nc), np.empty(nc)
-    extra, tight = np.empty((nc, 2, 2)), np.empty(nc, bool)
-    total = 0.0
-    for k in range(1, N + 1):
-        chance_constraint(X[k], k, S[k], dS[k], problem.z, obstacles, G, m, gam, dg, extra, tight, g)
-        total += sum(lam[k, i] * gam[i] for i in range(nc) if tight[i])
-    return total
+def _weighted_constraints(problem, U, lam, mode):
+    """``sum lam[k, i] c_{k,i}`` of the rollout of ``U``, straight from Algorithms 2 and 3
+    (`covariance_along`, `state_margins`)."""
+    X = np.empty((U.shape[0] + 1, 4))
+    rollout(problem.x0, U, problem.dt, problem.wheelbase, X)
+    return float((lam * state_margins(problem, X, covariance_along(problem, X, U, mode))).sum())
 
 
 @pytest.mark.parametrize("mode", [COV_CLOSED, COV_PRIOR, COV_OPEN], ids=["closed", "prior", "open"])
 @pytest.mark.parametrize("name", ["two-static", "dynamic"])
-def test_the_tightening_gradient_is_the_derivative_of_algorithms_2_and_3(problems, name, mode):
-    """Every state and control of a plan (taken as independent arguments), moved alone: the adjoint's
-    gradient equals the central difference of the multiplier-weighted tightenings."""
+def test_the_constraint_gradient_is_the_derivative_of_algorithms_2_and_3(problems, name, mode):
+    """Every control of a plan moved alone, the plan rolled out: the gradient of the linearized
+    Algorithm 2's adjoint, reduced through the rollout, equals the central difference of the
+    multiplier-weighted chance constraints."""
     problem = problems[name]
-    plan = solve(problem, "cilqg")
     rng = np.random.default_rng(3)
-    X = plan.states + rng.normal(0.0, [0.05, 0.05, 0.1, 0.02], plan.states.shape)
-    U = plan.controls + rng.normal(0.0, [0.1, 0.01], plan.controls.shape)
+    U = solve(problem, "cilqg").controls + rng.normal(0.0, [0.1, 0.01], (problem.horizon, 2))
     N, nc = U.shape[0], len(problem.constraint_names())
     lam = rng.uniform(0.0, 2.0, (N + 1, nc))
-    b = kernel_belief(problem)
+    lam[0] = 0.0
+    X = np.empty((N + 1, 4))
+    rollout(problem.x0, U, problem.dt, problem.wheelbase, X)
+    _, T, D, Ga, _ = coupling.first_order_model(problem, X, U, mode, problem.z)
     gx, gu = np.empty((N + 1, 4)), np.empty((N, 2))
-    psi = tightening_gradient(X, U, b.Sigma0, b.sigma_w, b.sigma_v, problem.meas_floor, problem.dt,
-                              problem.wheelbase, mode, problem.z, problem.obstacle_arrays(), lam, gx, gu)
-    assert psi == pytest.approx(_psi(problem, X, U, lam, mode), rel=1e-12)
+    coupling.constraint_gradient(Ga, T, D, lam, gx, gu)
+    jac = [model.jacobians(X[k], U[k], dt=problem.dt, wheelbase=problem.wheelbase) for k in range(N)]
+    grad = reduced_gradient(np.array([j[0] for j in jac]), np.array([j[1] for j in jac]), gx, gu)
     h = 1e-6
-    fx, fu = np.zeros_like(gx), np.zeros_like(gu)
-    for k in range(1, N + 1):
-        for a in range(4):
-            Xp, Xm = X.copy(), X.copy()
-            Xp[k, a] += h
-            Xm[k, a] -= h
-            fx[k, a] = (_psi(problem, Xp, U, lam, mode) - _psi(problem, Xm, U, lam, mode)) / (2 * h)
+    fd = np.zeros_like(U)
     for k in range(N):
         for a in range(2):
             Up, Um = U.copy(), U.copy()
             Up[k, a] += h
             Um[k, a] -= h
-            fu[k, a] = (_psi(problem, X, Up, lam, mode) - _psi(problem, X, Um, lam, mode)) / (2 * h)
-    scale = max(np.abs(fx).max(), np.abs(fu).max())
-    assert scale > 1e-3  # the tightening does depend on the plan
-    np.testing.assert_allclose(gx[1:], fx[1:], atol=1e-6 * scale)
-    np.testing.assert_allclose(gu, fu, atol=1e-6 * scale)
+            fd[k, a] = (_weighted_constraints(problem, Up, lam, mode) - _weighted_constraints(problem, Um, lam, mode)) \
+                / (2 * h)
+    scale = np.abs(fd).max()
+    assert scale > 1e-3
+    np.testing.assert_allclose(grad, fd, atol=1e-6 * scale)
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,14 @@
-"""The belief-coupled refinement (`cilqg.refine`, notes N31): its linearized Algorithm 2 and its
-constraints against the exact ones along perturbed plans, its Riccati recursion against Algorithm 1's
-where the belief plays no part, and its plans against IPOPT's and the KKT test."""
+"""The belief-coupled refinement (`cilqg.refine`, notes N31): the linearized Algorithm 2 and the
+constraints it runs on (`cilqg.coupling`) against the exact ones along perturbed plans, its Riccati
+recursion against Algorithm 1's where the belief plays no part, and its plans against IPOPT's and
+the KKT test."""
 import dataclasses
 import json
 
 import numpy as np
 import pytest
 
-from cilqg import ilqr, refine
+from cilqg import coupling, ilqr, refine
 from cilqg.barrier import BARRIER, Penalty
 from cilqg.belief import COV_CLOSED, COV_OPEN, COV_PRIOR
 from cilqg.kkt import kkt_residual
@@ -26,7 +27,7 @@ def problems():
 
 
 def _pack(S):
-    return S[..., refine.PI, refine.PJ]
+    return S[..., coupling.PI, coupling.PJ]
 
 
 def _perturbed(problem, U, dU):
@@ -43,16 +44,13 @@ def test_the_linearized_belief_predicts_algorithm_2_to_first_order(problems, mod
     plan = solve(problem, "cilqg")
     X, U = plan.states, plan.controls
     N = U.shape[0]
-    S = covariance_along(problem, X, U, mode)
-    T, D = np.empty((N, refine.NS, refine.NS)), np.empty((N, refine.NS, 6))
-    refine.linearize_belief(X, U, S, mode, problem.dt, problem.wheelbase, problem.sigma_w, problem.sigma_v,
-                            problem.meas_floor, T, D)
+    S, T, D, _, _ = coupling.first_order_model(problem, X, U, mode, problem.z)
     direction = np.random.default_rng(5).normal(0.0, [0.3, 0.02], U.shape)
     errors = []
     for eps in (1e-2, 1e-3):
         Xp = _perturbed(problem, U, eps * direction)
         exact = _pack(covariance_along(problem, Xp, U + eps * direction, mode)) - _pack(S)
-        ds = np.zeros((N + 1, refine.NS))
+        ds = np.zeros((N + 1, coupling.NS))
         for k in range(N):
             ds[k + 1] = T[k] @ ds[k] + D[k] @ np.concatenate([Xp[k] - X[k], eps * direction[k]])
         assert np.abs(exact).max() > 10 * eps * 1e-3  # the belief does move with the plan
@@ -64,13 +62,8 @@ def test_the_augmented_constraints_are_the_chance_constraints_to_first_order(pro
     problem = problems["two-static"]
     plan = solve(problem, "cilqg")
     X, U = plan.states, plan.controls
-    N, nc = U.shape[0], len(problem.constraint_names())
-    S = covariance_along(problem, X, U, COV_CLOSED)
-    T, D = np.empty((N, refine.NS, refine.NS)), np.empty((N, refine.NS, 6))
-    refine.linearize_belief(X, U, S, COV_CLOSED, problem.dt, problem.wheelbase, problem.sigma_w, problem.sigma_v,
-                            problem.meas_floor, T, D)
-    Ga, ma = np.empty((N + 1, nc, refine.NZ)), np.empty((N + 1, nc))
-    refine.augmented_constraints(X, S, problem.obstacle_arrays(), problem.z, 0.0, Ga, ma)
+    N = U.shape[0]
+    S, T, D, Ga, ma = coupling.first_order_model(problem, X, U, COV_CLOSED, problem.z)
     np.testing.assert_allclose(np.einsum("kia,ka->ki", Ga[1:, :, :4], X[1:]) + ma[1:],
                                state_margins(problem, X, S)[1:], atol=1e-12)
     direction = np.random.default_rng(6).normal(0.0, [0.3, 0.02], U.shape)
@@ -78,7 +71,7 @@ def test_the_augmented_constraints_are_the_chance_constraints_to_first_order(pro
     for eps in (1e-2, 1e-3):
         Up = U + eps * direction
         Xp = _perturbed(problem, U, eps * direction)
-        ds = np.zeros((N + 1, refine.NS))
+        ds = np.zeros((N + 1, coupling.NS))
         for k in range(N):
             ds[k + 1] = T[k] @ ds[k] + D[k] @ np.concatenate([Xp[k] - X[k], eps * direction[k]])
         model = np.einsum("kia,ka->ki", Ga[1:, :, :4], Xp[1:]) + np.einsum("kin,kn->ki", Ga[1:, :, 4:], ds[1:]) + ma[1:]
@@ -108,11 +101,12 @@ def test_the_augmented_riccati_recursion_is_algorithm_1s_without_a_belief():
     kff, Kfb = np.empty((N, 2)), np.empty((N, 2, 4))
     ok, dV1, dV2 = ilqr.backward_pass(X, U, A, B, ref, Qk, Rm, ilqr.Constraints(G, m, np.zeros_like(m), u_lo, u_hi),
                                       penalty, 1e-6, kff, Kfb)
-    Ga = np.zeros((N + 1, nc, refine.NZ))
+    Ga = np.zeros((N + 1, nc, coupling.NZ))
     Ga[:, :, :4] = G
-    kz, Kz = np.empty((N, 2)), np.empty((N, 2, refine.NZ))
-    okz, dz1, dz2 = refine._backward(X, np.zeros((N + 1, refine.NS)), U, A, B, np.zeros((N, refine.NS, refine.NS)),
-                                     np.zeros((N, refine.NS, 6)), ref, Qk, Rm, Ga, m, u_lo, u_hi, penalty, 1e-6, kz, Kz)
+    kz, Kz = np.empty((N, 2)), np.empty((N, 2, coupling.NZ))
+    NS = coupling.NS
+    okz, dz1, dz2 = refine._backward(X, np.zeros((N + 1, NS)), U, A, B, np.zeros((N, NS, NS)), np.zeros((N, NS, 6)),
+                                     ref, Qk, Rm, Ga, m, u_lo, u_hi, penalty, 1e-6, kz, Kz)
     assert ok and okz
     np.testing.assert_allclose(kz, kff, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(Kz[:, :, :4], Kfb, rtol=1e-10, atol=1e-12)
