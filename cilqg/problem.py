@@ -194,6 +194,7 @@ def kernel_settings(problem, method, warm=False):
     return _k.Settings(
         dt=float(problem.dt), wheelbase=float(problem.wheelbase), z=float(problem.z) if tighten else 0.0,
         t0=float(s.t0), t0_feasible=float(s.t0_warm if warm else s.t0),
+        t0_infeasible=float(s.t0 / s.mu if warm else s.t0),  # notes N25
         mu=float(s.mu), t_max=float(s.t_max),
         delta=float(s.relax_delta), weight=float(s.soft_weight), tol_inner=float(s.tol_inner),
         tol_x=float(s.tol_x), rho0=float(s.rho0), rho_max=float(s.rho_max), meas_floor=float(problem.meas_floor),

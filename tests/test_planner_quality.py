@@ -69,6 +69,42 @@ def test_an_infeasible_warm_start_recovers_and_ends_at_t_max():
     assert plan.barrier_t == problem.settings.t_max
 
 
+def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger_barrier():
+    """Notes N25: most two-static warm starts violate their new belief's constraints by millimetres;
+    phase I at t0 settles just outside and the cold retry does the work.  Dropping t to t0/mu when
+    an outer iteration does not halve the violation converges in fewer outer iterations, and to a
+    plan strictly feasible for its own belief."""
+    from cilqg import solver as K
+    from cilqg.guess import track
+    from cilqg.problem import control_bounds, get_method, kernel_belief, kernel_settings
+    m = get_method("cilqg")
+    outer = {"t0/mu": 0, "t0": 0}
+    starts = 0
+    for problem, U0, X0 in _closed_loop_problems("two-static", "cilqg", 1, 25):
+        if U0 is None:
+            continue
+        N, nc = problem.horizon, len(problem.constraint_names())
+        u_lo, u_hi = control_bounds(problem, m)
+        U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, np.empty((N + 1, 4)),
+                   np.empty((N, 2)))[1]
+        args = (kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
+        warm = kernel_settings(problem, m, warm=True)
+        assert warm.t0_infeasible == pytest.approx(warm.t0 / warm.mu)
+        assert kernel_settings(problem, m).t0_infeasible == warm.t0   # a cold start keeps t0
+        if K.start_violation(problem.x0, U1, *args, warm, timer(False)) <= 0.0:
+            continue
+        starts += 1
+        for name, s in (("t0/mu", warm), ("t0", warm._replace(t0_infeasible=warm.t0))):
+            X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
+            r = K.run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, *args, s, X, U, S, timer(False),
+                           np.empty((N + 1, nc)))
+            outer[name] += r.outer_iterations
+            if name == "t0/mu" and r.status == K.STATUS_CONVERGED:
+                assert r.max_constraint < 0.0 and r.barrier_t == warm.t_max
+    assert starts >= 5
+    assert outer["t0/mu"] < 0.75 * outer["t0"]
+
+
 def test_the_tracked_warm_start_returns_onto_the_previous_plan():
     """From a belief mean the filter moved sideways and turned, the shifted controls applied open
     loop drift off the previous plan; followed in closed loop (`guess.track`) they come back onto it,
@@ -235,16 +271,18 @@ def _closed_loop_problems(name, method, index, steps):
         ekf.step(plan.controls[0].copy(), sim.sense(scenario, world, streams))
 
 
-@pytest.mark.parametrize("method", ["cilqg", "cilqg-cl"])
-def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_starts(method):
+@pytest.mark.parametrize("method, index, steps", [("cilqg", 30, 5), ("cilqg-cl", 2, 20)])
+def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_starts(method, index, steps):
     """Notes N29: in closed loop a shifted plan can sit in a slow basin (a crawl through the gap) that
     Algorithm 1 leaves only a little per outer iteration, so it ends at max_iterations far above
-    what a cold start reaches.  `solve` then also runs the cold starts and keeps the better plan."""
+    what a cold start reaches.  `solve` then also runs the cold starts and keeps the better plan.
+    (Two-static episodes of seed 0 with such a replan in their first ``steps``; since N25's stronger
+    phase I they are rare for CILQG: 6 in 90 episodes.)"""
     from cilqg import solver as K
     from cilqg.problem import get_method, kernel_settings
     m = get_method(method)
     found = 0
-    for problem, U0, X0 in _closed_loop_problems("two-static", method, 0, 40):
+    for problem, U0, X0 in _closed_loop_problems("two-static", method, index, steps):
         if U0 is None:
             continue
         from cilqg.problem import control_bounds, kernel_belief
