@@ -66,6 +66,7 @@ class SolverSettings:
     backoff: float = 1e-3      # extra slack on each chance constraint [its units], room for the belief's change
     speed_sensitivity: bool = True  # the tightening's first-order change with speed enters the inner loop
     refine: bool = False       # refine Algorithm 1's plan on the belief-coupled problem (cilqg.refine, notes N31)
+    strong_phase1: bool = False  # an infeasible warm start's phase I drops t to t0/mu where t0 makes no headway (N25)
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12
@@ -194,7 +195,7 @@ def kernel_settings(problem, method, warm=False):
     return _k.Settings(
         dt=float(problem.dt), wheelbase=float(problem.wheelbase), z=float(problem.z) if tighten else 0.0,
         t0=float(s.t0), t0_feasible=float(s.t0_warm if warm else s.t0),
-        t0_infeasible=float(s.t0 / s.mu if warm else s.t0),  # notes N25
+        t_strong=float(s.t0 / s.mu if warm and s.strong_phase1 else s.t0),  # notes N25
         mu=float(s.mu), t_max=float(s.t_max),
         delta=float(s.relax_delta), weight=float(s.soft_weight), tol_inner=float(s.tol_inner),
         tol_x=float(s.tol_x), rho0=float(s.rho0), rho_max=float(s.rho_max), meas_floor=float(problem.meas_floor),

@@ -31,7 +31,7 @@ class Settings(NamedTuple):
     z: float                  # Phi^-1(p), the tightening factor (0: no tightening, CILQR)
     t0: float                 # initial barrier parameter t (a cold start)
     t0_feasible: float        # initial t from a strictly feasible start
-    t0_infeasible: float      # initial t from an infeasible start (phase I, notes N19, N25)
+    t_strong: float           # phase I drops to it where t0 makes no headway (t0: never; notes N25)
     mu: float                 # t <- mu t per outer iteration
     t_max: float              # final t
     delta: float              # the relaxed barrier's slack threshold (phase I)
@@ -119,7 +119,7 @@ def inner_penalty(settings, t, feasible):
 def cold_start(settings):
     """``settings`` with the cold barrier schedule: ``t0`` also from a strictly feasible start."""
     s = settings
-    return Settings(dt=s.dt, wheelbase=s.wheelbase, z=s.z, t0=s.t0, t0_feasible=s.t0, t0_infeasible=s.t0, mu=s.mu,
+    return Settings(dt=s.dt, wheelbase=s.wheelbase, z=s.z, t0=s.t0, t0_feasible=s.t0, t_strong=s.t0, mu=s.mu,
                     t_max=s.t_max, delta=s.delta, weight=s.weight, tol_inner=s.tol_inner, tol_x=s.tol_x, rho0=s.rho0,
                     rho_max=s.rho_max, meas_floor=s.meas_floor, backoff=s.backoff,
                     speed_sensitivity=s.speed_sensitivity, max_outer=s.max_outer, max_inner=s.max_inner,
@@ -309,8 +309,8 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
         if outer >= settings.max_outer:
             break
         if not feasible:
-            if outer >= 1 and barrier and cmax > 0.5 * worst[(outer - 1) % 4] and t > settings.t0_infeasible:
-                t = settings.t0_infeasible  # phase I did not halve the violation: a stronger barrier (notes N25)
+            if outer >= 1 and barrier and cmax > 0.5 * worst[(outer - 1) % 4] and t > settings.t_strong:
+                t = settings.t_strong  # phase I did not halve the violation: a stronger barrier (notes N25)
             worst[outer % 4] = cmax
             if outer >= 3 and cmax > 0.9 * worst[(outer - 3) % 4]:
                 break  # infeasible and no 10 % progress in three outer iterations: give up
@@ -427,7 +427,7 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
                              relax)
     if settings.penalty != BARRIER:
         return result
-    if result.status == STATUS_INFEASIBLE and result.barrier_t < settings.t0:
+    if result.status == STATUS_INFEASIBLE and settings.t_strong < settings.t0 and result.barrier_t < settings.t0:
         # notes N25: the strong phase I of an infeasible warm start found no feasible plan; the least
         # violating plan is sought as from a cold start's t0 (the strong barrier's brakes)
         again = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings), X, U, Sigma,

@@ -70,10 +70,12 @@ def test_an_infeasible_warm_start_recovers_and_ends_at_t_max():
 
 
 def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger_barrier():
-    """Notes N25: most two-static warm starts violate their new belief's constraints by millimetres;
-    phase I at t0 settles just outside and the cold retry does the work.  Dropping t to t0/mu when
-    an outer iteration does not halve the violation converges in fewer outer iterations, and to a
-    plan strictly feasible for its own belief."""
+    """Notes N25 (``SolverSettings.strong_phase1``, off by default): most two-static warm starts violate
+    their new belief's constraints by millimetres; phase I at t0 settles just outside and the cold
+    retry does the work.  Dropping t to t0/mu when an outer iteration does not halve the violation
+    converges in fewer outer iterations, and to a plan strictly feasible for its own belief."""
+    import copy
+    from dataclasses import replace
     from cilqg import solver as K
     from cilqg.guess import track
     from cilqg.problem import control_bounds, get_method, kernel_belief, kernel_settings
@@ -88,13 +90,16 @@ def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger
         U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, np.empty((N + 1, 4)),
                    np.empty((N, 2)))[1]
         args = (kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
-        warm = kernel_settings(problem, m, warm=True)
-        assert warm.t0_infeasible == pytest.approx(warm.t0 / warm.mu)
-        assert kernel_settings(problem, m).t0_infeasible == warm.t0   # a cold start keeps t0
+        default = kernel_settings(problem, m, warm=True)
+        strong = copy.copy(problem)
+        strong.settings = replace(problem.settings, strong_phase1=True)
+        warm = kernel_settings(strong, m, warm=True)
+        assert default.t_strong == default.t0 and warm == default._replace(t_strong=default.t0 / default.mu)
+        assert kernel_settings(problem, m).t_strong == warm.t0   # a cold start keeps t0
         if K.start_violation(problem.x0, U1, *args, warm, timer(False)) <= 0.0:
             continue
         starts += 1
-        for name, s in (("t0/mu", warm), ("t0", warm._replace(t0_infeasible=warm.t0))):
+        for name, s in (("t0/mu", warm), ("t0", warm._replace(t_strong=warm.t0))):
             X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
             r = K.run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, *args, s, X, U, S, timer(False),
                            np.empty((N + 1, nc)))
@@ -103,6 +108,18 @@ def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger
                 assert r.max_constraint < 0.0 and r.barrier_t == warm.t_max
     assert starts >= 5
     assert outer["t0/mu"] < 0.75 * outer["t0"]
+
+
+def test_strong_phase1_is_a_solver_setting_of_the_scenario_file():
+    from scenarios.loader import loads
+    from scenarios.table import ScenarioError
+    lines = open(load("two-static").source).read().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("[solver]"))
+    with_line = lambda line: "\n".join(lines[:at + 1] + [line] + lines[at + 1:])
+    assert loads(with_line("strong_phase1 = true")).problem().settings.strong_phase1 is True
+    assert load("two-static").problem().settings.strong_phase1 is False
+    with pytest.raises(ScenarioError, match="strong_phase1"):
+        loads(with_line("strong_phase1 = 1"))
 
 
 def test_the_tracked_warm_start_returns_onto_the_previous_plan():
@@ -271,18 +288,16 @@ def _closed_loop_problems(name, method, index, steps):
         ekf.step(plan.controls[0].copy(), sim.sense(scenario, world, streams))
 
 
-@pytest.mark.parametrize("method, index, steps", [("cilqg", 30, 5), ("cilqg-cl", 2, 20)])
-def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_starts(method, index, steps):
+@pytest.mark.parametrize("method", ["cilqg", "cilqg-cl"])
+def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_starts(method):
     """Notes N29: in closed loop a shifted plan can sit in a slow basin (a crawl through the gap) that
     Algorithm 1 leaves only a little per outer iteration, so it ends at max_iterations far above
-    what a cold start reaches.  `solve` then also runs the cold starts and keeps the better plan.
-    (Two-static episodes of seed 0 with such a replan in their first ``steps``; since N25's stronger
-    phase I they are rare for CILQG: 6 in 90 episodes.)"""
+    what a cold start reaches.  `solve` then also runs the cold starts and keeps the better plan."""
     from cilqg import solver as K
     from cilqg.problem import get_method, kernel_settings
     m = get_method(method)
     found = 0
-    for problem, U0, X0 in _closed_loop_problems("two-static", method, index, steps):
+    for problem, U0, X0 in _closed_loop_problems("two-static", method, 0, 40):
         if U0 is None:
             continue
         from cilqg.problem import control_bounds, kernel_belief
