@@ -269,6 +269,21 @@ def test_closed_loop_cilqg_does_not_stop_in_the_gap(index):
     assert last[0] >= 40.0 and last[2] > 3.0   # past the stop distance, at speed
 
 
+@pytest.mark.slow
+def test_closed_loop_cilqg_with_strong_phase1_does_not_stop_in_the_gap():
+    """Notes N25: with ``strong_phase1`` the strong barrier's least-violating plans brake, and taking
+    them replan after replan stopped the vehicle of episode 116 in the gap.  A strong phase I that
+    ends infeasible is repeated at t0, and the vehicle passes the gap."""
+    from dataclasses import replace
+    from montecarlo.loop.episode import run_episode
+    scenario = load("two-static")
+    scenario = replace(scenario, solver=replace(scenario.solver, strong_phase1=True))
+    result = run_episode(scenario, "cilqg", 116, 0, keep_plans=False)
+    last = result.steps[-1].true_state
+    assert result.status == "ok"
+    assert last[0] >= 40.0 and last[2] > 3.0   # past the stop distance, at speed
+
+
 def _closed_loop_problems(name, method, index, steps):
     """The replanning problems of episode ``index`` (seed 0) of ``name`` with their warm starts,
     ``(problem, warm_start, warm_states)`` per step, driven by `solve` as `montecarlo.loop.episode` is."""
