@@ -428,8 +428,8 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     if settings.penalty != BARRIER:
         return result
     if result.status == STATUS_INFEASIBLE and settings.t_strong < settings.t0 and result.barrier_t < settings.t0:
-        # notes N25: the strong phase I of an infeasible warm start found no feasible plan; the least
-        # violating plan is sought as from a cold start's t0 (the strong barrier's brakes)
+        # notes N25: the strong phase I found no feasible plan, and its least violating plan brakes;
+        # the least violating plan is sought from the warm start at t0 instead
         again = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings), X, U, Sigma,
                                 timer, relax)
         result = with_iterations(again, result.outer_iterations + again.outer_iterations,
