@@ -26,6 +26,18 @@ def _project(points, s_cum, px, py):
     return best_s
 
 
+@njit(cache=True)
+def _sample(points, s_cum, heading, direction, s, pos, h):
+    """Positions ``pos`` and headings ``h`` at arclengths ``s`` on the polyline; the end segments extend."""
+    last = s_cum.shape[0] - 2
+    for j in range(s.shape[0]):
+        i = min(max(np.searchsorted(s_cum, s[j], side="right") - 1, 0), last)
+        ds = s[j] - s_cum[i]
+        pos[j, 0] = points[i, 0] + ds * direction[i, 0]
+        pos[j, 1] = points[i, 1] + ds * direction[i, 1]
+        h[j] = heading[i]
+
+
 @dataclass(frozen=True)
 class Path:
     """A polyline ``points (n, 2)`` with its cumulative arclength; extended straight past both ends."""
@@ -38,7 +50,9 @@ class Path:
         seg = np.diff(pts, axis=0)
         lengths = np.hypot(seg[:, 0], seg[:, 1])
         object.__setattr__(self, "_s", np.concatenate([[0.0], np.cumsum(lengths)]))
-        object.__setattr__(self, "_heading", np.unwrap(np.arctan2(seg[:, 1], seg[:, 0])))
+        heading = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+        object.__setattr__(self, "_heading", heading)
+        object.__setattr__(self, "_direction", np.column_stack([np.cos(heading), np.sin(heading)]))
 
     @property
     def length(self):
@@ -47,10 +61,8 @@ class Path:
     def sample(self, s):
         """Positions ``(len(s), 2)`` and headings at arclengths ``s`` (beyond the ends: straight on)."""
         s = np.atleast_1d(np.asarray(s, dtype=float))
-        i = np.clip(np.searchsorted(self._s, s, side="right") - 1, 0, len(self._s) - 2)
-        h = self._heading[i]
-        ds = s - self._s[i]
-        pos = self.points[i] + ds[:, None] * np.column_stack([np.cos(h), np.sin(h)])
+        pos, h = np.empty((s.shape[0], 2)), np.empty(s.shape[0])
+        _sample(self.points, self._s, self._heading, self._direction, s, pos, h)
         return pos, h
 
     def project(self, p):
