@@ -252,6 +252,8 @@ def test_bench_replans_reports_the_status_mix_next_to_the_cold_mean(tmp_path, ca
     assert sum(row["status"].values()) == pytest.approx(1.0)
     assert row["ratio_to_cold"] == pytest.approx(row["mean_ms"] / row["cold_mean_ms"])
     assert row["mean_ms"] > 0 and row["p95_ms"] >= 0 and row["outer_iterations"] >= 1
+    # the episode's wall time per step holds the solve and the rest of the loop
+    assert row["step_ms"] > row["mean_ms"] and row["outside_solver_ms"] > 0 and row["episode_s"] > 0
     assert cli.main(["bench", "--replans", "0"]) == 2
     assert "--replans" in capsys.readouterr().err
 

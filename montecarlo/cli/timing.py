@@ -67,9 +67,11 @@ def _print_replans(rows, as_json):
     if as_json:
         print(json.dumps(rows, indent=1))
         return 0
+    print("replan times [ms]; step: episode wall time per closed-loop step, outside: its part outside the solve")
     print(f"{'scenario':15s} {'method':11s} {'replans':>7s}  {'conv':>5s} {'infeas':>6s} {'recov':>5s} {'maxit':>5s} "
           f"{'fallb':>5s}"
-          f"  {'mean':>6s} {'p95':>6s}  {'outer':>5s} {'inner':>5s}  {'cold mean':>9s} {'ratio':>5s}")
+          f"  {'mean':>6s} {'p95':>6s}  {'outer':>5s} {'inner':>5s}  {'cold mean':>9s} {'ratio':>5s}"
+          f"  {'step':>6s} {'outside':>7s}")
     for r in rows:
         mix = r["status"]
         pct = [f"{100 * (mix[k] or 0.0):4.1f}%" for k in REPLAN_STATUSES]
@@ -77,6 +79,7 @@ def _print_replans(rows, as_json):
         print(f"{r['scenario']:15s} {r['method']:11s} {r['replans']:7d}  {pct[0]:>5s} {pct[1]:>6s} {pct[2]:>5s} "
               f"{pct[3]:>5s} {pct[4]:>5s}  {r['mean_ms']:6.3f} {r['p95_ms']:6.3f}  {r['outer_iterations']:5.2f} "
               f"{r['inner_iterations']:5.2f}  {r['cold_mean_ms']:9.3f} {r['ratio_to_cold']:5.2f}"
+              f"  {r['step_ms']:6.3f} {r['outside_solver_ms']:7.3f}"
               + "".join(f"  {k} {100 * v:.1f}%" for k, v in other.items() if v))
     return 0
 

@@ -69,12 +69,16 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
     warm started from the previous plan shifted), next to ``cold_runs`` cold solves (`bench`) of the
     scenario's initial belief: the replans' status mix (`replan_mix`), mean and p95 solve time [ms],
     mean outer and inner iterations (all replans, and the converged ones), and the ratio of the
-    mean replan time to the cold mean."""
+    mean replan time to the cold mean.  Throughput: ``step_ms``, the episodes' wall time per
+    closed-loop step, of which ``outside_solver_ms`` is spent outside the solve (building the
+    problem, the simulator, filterpy's EKF, the records), and ``episode_s``, the mean episode."""
     problem = scenario.problem()
     warm_up(problem, method)
     first = solve(problem, method)  # and the warm path's kernels: their first call is not a replan's time
     solve(problem, method, warm_start=shift(first.controls), warm_states=shift_states(first.states, problem.dt))
-    steps = [s for i in range(episodes) for s in run_episode(scenario, method, i, seed, keep_plans=False).steps]
+    results = [run_episode(scenario, method, i, seed, keep_plans=False) for i in range(episodes)]
+    steps = [s for r in results for s in r.steps]
+    wall_ms = 1e3 * sum(r.elapsed_s for r in results)
     status = np.array([s.status for s in steps], dtype=object)
     ms = np.array([s.solve_ms for s in steps], float)
     outer = np.array([s.outer_iterations for s in steps], float)
@@ -94,4 +98,6 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
             "converged_outer_iterations": mean(outer[conv]), "converged_inner_iterations": mean(inner[conv]),
             "cold_mean_ms": cold["mean_ms"], "cold_median_ms": cold["median_ms"],
             "cold_outer_iterations": cold["outer_iterations"], "cold_inner_iterations": cold["iterations"],
-            "ratio_to_cold": None if mean_ms is None else mean_ms / cold["mean_ms"]}
+            "ratio_to_cold": None if mean_ms is None else mean_ms / cold["mean_ms"],
+            "step_ms": wall_ms / len(steps), "outside_solver_ms": (wall_ms - float(ms[solved].sum())) / len(steps),
+            "episode_s": wall_ms / 1e3 / episodes}
