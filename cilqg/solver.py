@@ -88,6 +88,16 @@ class Workspace(NamedTuple):
     relax: np.ndarray         # (N+1, nc) slack allowed on each constraint (zeros: the problem as posed; notes N30)
 
 
+class Start(NamedTuple):
+    """The buffers a run of Algorithm 1 starts with (`fresh_start`), or a start whose plan has already
+    been through Algorithms 2 and 3 (`evaluate_start`): ``X``, ``Sigma`` and ``cons`` then hold it."""
+
+    evaluated: bool
+    cmax: float               # evaluated: the start's largest tightened constraint value
+    cons: Constraints
+    work: Workspace
+
+
 STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_INFEASIBLE, STATUS_NUMERICAL, STATUS_RECOVERED = 0, 1, 2, 3, 4
 STATUS_NAMES = ("converged", "max_iterations", "infeasible", "numerical_failure", "recovered")
 
@@ -106,6 +116,24 @@ def workspace(N, nc):
                      dSigma_dv=np.zeros((N + 1, NX, NX)), Gk=np.empty((nc, NX)), mk=np.empty(nc), gk=np.empty(nc),
                      dgamma_dv=np.empty(nc), obstacle_cov=np.empty((nc, 2, 2)), tightened=np.empty(nc, np.bool_),
                      relax=np.zeros((N + 1, nc)))
+
+
+@njit(cache=True)
+def fresh_start(N, nc, u_lo, u_hi):
+    """A `Start` that Algorithm 1 rolls out and evaluates itself (line 1)."""
+    return Start(False, np.inf, constraints(N, nc, u_lo, u_hi), workspace(N, nc))
+
+
+@njit(cache=True)
+def evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer):
+    """The control sequence ``Ub`` rolled out into ``X`` and through Algorithms 2 and 3 (``Sigma``),
+    unrelaxed: how infeasible a start it is, and a `Start` Algorithm 1 resumes from without
+    repeating that evaluation (not profiled: a look at a start)."""
+    start = fresh_start(Ub.shape[0], n_state_constraints(obstacles), u_lo, u_hi)
+    rollout(x0, Ub, settings.dt, settings.wheelbase, X)
+    cmax = belief_and_constraints(X, Ub, belief, obstacles, settings, Sigma, start.cons, start.work,
+                                  Timer(False, timer.clock, timer.seconds))
+    return Start(True, cmax, start.cons, start.work)
 
 
 @njit(cache=True, inline='always')
@@ -258,11 +286,13 @@ V_CRAWL = 0.02  # [m/s] the braking fallback's final speed (strictly inside v >=
 
 
 @njit(cache=True)
-def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
+def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, start):
     """Algorithm 1 (CILQG Algorithm), from the control sequence ``U0``; returns its `Result`.
 
     ``relax`` ``(N+1, nc)``: slack on each tightened state constraint, zeros for the problem as posed
-    (the recovery of notes N30 solves within a relaxation).
+    (the recovery of notes N30 solves within a relaxation).  ``start``: its buffers (`fresh_start`), or
+    ``U0`` already evaluated into ``X`` and ``Sigma`` (`evaluate_start`, unrelaxed), which the first
+    outer iteration then takes as it is.
 
     x_bar <- forward simulation of u_bar under zero noise                          (line 1)
     while not converged:                                                           (outer loop)
@@ -275,23 +305,25 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     Converged when ``t`` has reached ``t_max`` (barrier methods) and the last outer iteration moved
     the plan by less than ``tol_x`` (so the tightening along the plan is the one it was solved for).
     """
-    N = U0.shape[0]
     t_begin = tic(timer)
     barrier = settings.penalty == BARRIER
-    nc = n_state_constraints(obstacles)
-    cons, work = constraints(N, nc, u_lo, u_hi), workspace(N, nc)
+    cons, work = start.cons, start.work
     work.relax[:] = relax
     Xprev, Uprev = work.Xprev, work.Uprev
     U[:] = U0
-    rollout(x0, U, settings.dt, settings.wheelbase, X)                                     # line 1
+    if not start.evaluated:
+        rollout(x0, U, settings.dt, settings.wheelbase, X)                                 # line 1
     t = settings.t0 if barrier else 1.0
     rho = settings.rho0
     status, outer, inner, J = STATUS_MAX_ITER, 0, 0, np.inf
     moved, was_feasible, backoffs, backed_off = np.inf, False, 0, False
     worst = np.full(4, np.inf)  # the violation of the last outer iterations, to stop a hopeless phase I
     while True:
-        cmax = belief_and_constraints(X, U, belief, obstacles, settings, Sigma, cons, work,
-                                      timer)                                             # Algorithms 2, 3
+        if outer == 0 and start.evaluated:
+            cmax = start.cmax
+        else:
+            cmax = belief_and_constraints(X, U, belief, obstacles, settings, Sigma, cons, work,
+                                          timer)                                         # Algorithms 2, 3
         backed_off = barrier and was_feasible and cmax >= 0.0
         if backed_off:
             backoffs += 1
@@ -342,11 +374,9 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
 def start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer):
     """Largest tightened constraint value of the plan of the control sequence ``Ub`` (its rollout,
     Algorithms 2 and 3 along it; not profiled): how infeasible a start it is."""
-    N, nc = Ub.shape[0], n_state_constraints(obstacles)
-    X, Sigma = np.empty((N + 1, NX)), np.empty((N + 1, NX, NX))
-    rollout(x0, Ub, settings.dt, settings.wheelbase, X)
-    return belief_and_constraints(X, Ub, belief, obstacles, settings, Sigma, constraints(N, nc, u_lo, u_hi),
-                                  workspace(N, nc), Timer(False, timer.clock, timer.seconds))
+    N = Ub.shape[0]
+    return evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, np.empty((N + 1, NX)),
+                          np.empty((N + 1, NX, NX)), timer).cmax
 
 
 @njit(cache=True)
@@ -391,7 +421,8 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
             c = state_constraint_value(cons.G, cons.m, cons.gamma, k, i, x)
             if c >= 0.0:
                 relax[k, i] = c + RECOVERY_SLACK
-    r = cilqg_algorithm(x0, Ur, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax)
+    r = cilqg_algorithm(x0, Ur, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax,
+                        fresh_start(N, nc, u_lo, u_hi))
     outer, inner = result.outer_iterations + r.outer_iterations, result.inner_iterations + r.inner_iterations
     if r.status == STATUS_NUMERICAL or not r.max_constraint < 0.0:
         relax[:] = 0.0
@@ -419,19 +450,21 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     the relaxation.  Either way the caller gets controls and a status.
     """
     relax[:] = 0.0
-    if U1.shape[0] == U0.shape[0]:
-        c1 = start_violation(x0, U1, belief, obstacles, u_lo, u_hi, settings, timer)
-        if c1 < 0.0 or c1 < start_violation(x0, U0, belief, obstacles, u_lo, u_hi, settings, timer):
-            U0 = U1
+    N, nc = U0.shape[0], n_state_constraints(obstacles)
+    start = fresh_start(N, nc, u_lo, u_hi)
+    if U1.shape[0] == N:
+        tracked = evaluate_start(x0, U1, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer)
+        if tracked.cmax < 0.0 or tracked.cmax < start_violation(x0, U0, belief, obstacles, u_lo, u_hi, settings, timer):
+            U0, start = U1, tracked
     result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
-                             relax)
+                             relax, start)
     if settings.penalty != BARRIER:
         return result
     if result.status == STATUS_INFEASIBLE and settings.t_strong < settings.t0 and result.barrier_t < settings.t0:
         # notes N25: the strong phase I found no feasible plan, and its least violating plan brakes;
         # the least violating plan is sought from the warm start at t0 instead
         again = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings), X, U, Sigma,
-                                timer, relax)
+                                timer, relax, fresh_start(N, nc, u_lo, u_hi))
         result = with_iterations(again, result.outer_iterations + again.outer_iterations,
                                  result.inner_iterations + again.inner_iterations)
     Ub, Xb, Sb = np.empty_like(U), np.empty_like(X), np.empty_like(Sigma)
@@ -445,7 +478,7 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
             if start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer) >= result.max_constraint:
                 break  # braking is no better a start: keep the least-violating plan found
         retry = cilqg_algorithm(x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings),
-                                Xb, Ub, Sb, timer, relax)
+                                Xb, Ub, Sb, timer, relax, fresh_start(N, nc, u_lo, u_hi))
         outer = result.outer_iterations + retry.outer_iterations
         inner = result.inner_iterations + retry.inner_iterations
         if retry.max_constraint < result.max_constraint:

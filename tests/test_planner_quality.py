@@ -52,6 +52,39 @@ def test_a_strictly_feasible_warm_start_resumes_at_t_max_and_converges_at_once(n
     assert warm.cost == pytest.approx(cold.cost, rel=1e-2)
 
 
+@pytest.mark.parametrize("name, dy, feasible", [("two-static", 0.0, True), ("two-static", 0.3, False),
+                                                ("dynamic", 0.0, False)])
+def test_algorithm_1_from_an_evaluated_start_is_algorithm_1_from_its_controls(name, dy, feasible):
+    """`solver.evaluate_start` hands Algorithm 1 a start already through Algorithms 2 and 3, and the
+    first outer iteration skips that evaluation: the plan, its belief and its result are those of
+    Algorithm 1 rolling the same controls out itself, bit for bit.  The start: the cold plan shifted,
+    from its state at step 1 moved ``dy`` to the side (strictly feasible, or not)."""
+    from cilqg import solver as K
+    from cilqg.chance import n_state_constraints
+    from cilqg.problem import control_bounds, get_method, kernel_belief, kernel_settings, shift
+    problem = load(name).problem()
+    m = get_method("cilqg")
+    u_lo, u_hi = control_bounds(problem, m)
+    N, nc = problem.horizon, n_state_constraints(problem.obstacle_arrays())
+    cold = solve(problem, "cilqg")
+    x0, start_controls = cold.states[1] + np.array([0.0, dy, 0.0, 0.0]), shift(cold.controls)
+    args = (problem.ref, problem.Q, problem.R, kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi,
+            kernel_settings(problem, m, warm=True))
+    runs = []
+    for evaluated in (False, True):
+        X, U, S, relax = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4)), np.zeros((N + 1, nc))
+        start = K.fresh_start(N, nc, u_lo, u_hi)
+        if evaluated:
+            start = K.evaluate_start(x0, start_controls, *args[3:], X, S, timer(False))
+            assert (start.cmax < 0.0) == feasible
+        r = K.cilqg_algorithm(x0, start_controls, *args, X, U, S, timer(False), relax, start)
+        runs.append((r, X, U, S))
+    (r0, *plan0), (r1, *plan1) = runs
+    assert r0 == r1 and r0.outer_iterations >= 1
+    for a, b in zip(plan0, plan1):
+        assert np.array_equal(a, b)
+
+
 def test_an_infeasible_warm_start_recovers_and_ends_at_t_max():
     """Zero controls as a warm start of two-static run into the lower box's margin: phase I on the
     cold schedule up to t_max (notes N25), converged and strictly feasible."""
