@@ -99,5 +99,6 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
             "cold_mean_ms": cold["mean_ms"], "cold_median_ms": cold["median_ms"],
             "cold_outer_iterations": cold["outer_iterations"], "cold_inner_iterations": cold["iterations"],
             "ratio_to_cold": None if mean_ms is None else mean_ms / cold["mean_ms"],
-            "step_ms": wall_ms / len(steps), "outside_solver_ms": (wall_ms - float(ms[solved].sum())) / len(steps),
+            "step_ms": wall_ms / max(len(steps), 1),
+            "outside_solver_ms": (wall_ms - float(ms[solved].sum())) / max(len(steps), 1),
             "episode_s": wall_ms / 1e3 / episodes}
