@@ -8,7 +8,7 @@ built here from a *path of states to follow* by one simple feedback rollout (`tr
   the plan they came from (a heading error grows into a lateral one along the horizon), and the
   shifted plan, which rested on its chance constraints, turns infeasible; followed in closed loop
   the rollout returns onto the previous plan (its violation is typically ten times smaller, though
-  often not yet negative: `solver.plan` takes the less violating of the two starts);
+  often not yet negative: `infeasible.plan` takes the less violating of the two starts);
 * a detour (notes N26): the reference shifted sideways around an obstacle it runs into
   (`detours`).  A cold start from zero controls heads straight on; when that rollout runs into a
   static obstacle and the reference into its margin, the barrier's push is symmetric about the

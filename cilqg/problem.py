@@ -11,6 +11,7 @@ from .belief import COV_CLOSED, COV_NONE, COV_OPEN, COV_PRIOR, Belief, covarianc
 from .chance import Obstacles, control_chance_constraint, n_state_constraints, state_constraints, tightening
 from .model import NU, NX, curvature
 from . import solver as _k
+from .infeasible import cold_runs, run_plan
 from .timing import PHASE_NAMES, timer as phase_timer
 from .guess import blocking_obstacle, detours, obstacle_gates, track
 from .ilqr import plan_tracking_cost
@@ -217,7 +218,7 @@ def control_bounds(problem, method):
                                      problem.wheelbase)
 
 
-_NO_START = np.zeros((0, NU))  # `solver.plan` without a second warm start
+_NO_START = np.zeros((0, NU))  # `infeasible.plan` without a second warm start
 
 
 def cold_starts(problem, method, u_lo, u_hi, detour=True):
@@ -268,12 +269,13 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
     gates = obstacle_gates(problem)
     nc = n_state_constraints(common[4])
+    cold = cold_runs(N)  # the cold runs its starts share (notes N29)
 
     def attempt(U_start, U_alt, from_warm):
         """One run of Algorithm 1: ``(key, result, X, U, Sigma, blocked, relax)``, the least key the best."""
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
         relax = np.empty((N + 1, nc))
-        r = _k.run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax)
+        r = run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax, cold)
         blocked = blocking_obstacle(problem, X, gates) if compared else None
         key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0,
                r.status != _k.STATUS_RECOVERED, r.cost)

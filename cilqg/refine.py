@@ -295,6 +295,6 @@ def _refine_of_tuples(x0, X, U, Sigma, ref, Qk, Rm, belief, obstacles, u_lo, u_h
 
 
 def run_refine(x0, X, U, Sigma, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings):
-    """`refine` called from Python (the named tuples cross as plain tuples, as in `solver.run_plan`)."""
+    """`refine` called from Python (the named tuples cross as plain tuples, as in `infeasible.run_plan`)."""
     return _refine_of_tuples(x0, X, U, Sigma, ref, Qk, Rm, tuple(belief), tuple(obstacles), u_lo, u_hi,
                              tuple(settings))

@@ -3,7 +3,8 @@
 The four methods of Sec. V and CILQG-CL (notes N27) are configurations of this one solver
 (`METHODS`): which belief covariance tightens the constraints (closed loop, its a-priori part,
 open loop or none, Algorithm 2) and whether the tightened constraints enter as a barrier or as
-soft penalties.
+soft penalties.  `infeasible.plan` runs Algorithm 1 for a solve, with the way out of an
+infeasible start.
 """
 from typing import NamedTuple
 
@@ -11,11 +12,10 @@ import numpy as np
 from numba import njit
 
 from .barrier import BARRIER, Penalty
-from .belief import Belief, variance_propagation
-from .chance import Obstacles, chance_constraint, n_state_constraints
-from .ilqr import (Constraints, backward_pass, evaluate, line_search, linearize, max_constraint,
-                   plan_tracking_cost, state_constraint_value)
-from .model import NU, NW, NX, dynamics, rollout
+from .belief import variance_propagation
+from .chance import chance_constraint, n_state_constraints
+from .ilqr import Constraints, backward_pass, evaluate, line_search, linearize, max_constraint, plan_tracking_cost
+from .model import NU, NW, NX, rollout
 from .timing import P_BACKWARD, P_CHANCE, P_FORWARD, P_LINEARIZE, P_TOTAL, P_VARIANCE, Timer, lap, tic
 
 
@@ -272,20 +272,6 @@ def back_off(x0, X, U, belief, obstacles, settings, Sigma, cons, work, timer):
 
 
 @njit(cache=True)
-def braking_sequence(x0, u_lo, u_hi, dt, wheelbase, U):
-    """Decelerate within the (tightened) bound to a crawl, wheels straight: the feasibility fallback (notes N20)."""
-    x, xn, w = x0.copy(), np.empty(NX), np.zeros(2)
-    for k in range(U.shape[0]):
-        U[k, 0] = min(max((V_CRAWL - x[2]) / dt, u_lo[0]), u_hi[0])
-        U[k, 1] = min(max(0.0, u_lo[1]), u_hi[1])
-        dynamics(x, U[k], w, dt, wheelbase, xn)
-        x[:] = xn
-
-
-V_CRAWL = 0.02  # [m/s] the braking fallback's final speed (strictly inside v >= 0)
-
-
-@njit(cache=True)
 def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, start):
     """Algorithm 1 (CILQG Algorithm), from the control sequence ``U0``; returns its `Result`.
 
@@ -385,122 +371,3 @@ def with_iterations(r, outer, inner):
     return Result(status=r.status, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
                   barrier_cost=r.barrier_cost, max_constraint=r.max_constraint, barrier_t=r.barrier_t, backoffs=r.backoffs,
                   final_backoff=r.final_backoff)
-
-
-RECOVERY_SLACK = 1e-3  # [constraint units, m] room left inside each relaxed constraint: a strictly feasible start
-RECOVERY_INSET = 1e-5  # a control at its bound is moved inside by this fraction of the bounds' range
-
-
-@njit(cache=True)
-def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, result, relax):
-    """Notes N30.  Recover the least violating plan ``(X, U)`` of an infeasible ``result``: relax each
-    tightened state constraint it violates by that violation, and solve within the relaxation.
-
-        U <- U clipped strictly inside the control bounds (they are not relaxed); X <- its rollout
-        s_{k,i} = c_{k,i}(X, U) + slack  where c_{k,i} = G x_k + m + gamma >= 0, else 0
-        Algorithm 1 from (X, U) on  G x_k + m + gamma - s_{k,i} <= 0     (a strictly feasible start)
-
-    The chance constraints the plan meets it keeps at p, and the others no worse than the least
-    violating plan.  On success ``(X, U, Sigma)`` hold the recovered plan, ``relax`` its ``s``, and the
-    `Result` has status ``STATUS_RECOVERED``, the iterations of both runs and the plan's largest
-    unrelaxed constraint value (> 0); otherwise ``result`` comes back unchanged with ``relax`` zero.
-    """
-    N, nc = U.shape[0], n_state_constraints(obstacles)
-    cons, work = constraints(N, nc, u_lo, u_hi), workspace(N, nc)
-    relax[:] = 0.0
-    Xr, Ur, Sr = np.empty_like(X), U.copy(), np.empty_like(Sigma)
-    for k in range(N):  # the control bounds are not relaxed: the start's controls strictly inside them
-        for i in range(NU):
-            inset = RECOVERY_INSET * (u_hi[i] - u_lo[i])
-            Ur[k, i] = min(max(Ur[k, i], u_lo[i] + inset), u_hi[i] - inset)
-    rollout(x0, Ur, settings.dt, settings.wheelbase, Xr)
-    belief_and_constraints(Xr, Ur, belief, obstacles, settings, Sr, cons, work, timer)
-    for k in range(1, N + 1):
-        x = (Xr[k, 0], Xr[k, 1], Xr[k, 2], Xr[k, 3])
-        for i in range(nc):
-            c = state_constraint_value(cons.G, cons.m, cons.gamma, k, i, x)
-            if c >= 0.0:
-                relax[k, i] = c + RECOVERY_SLACK
-    r = cilqg_algorithm(x0, Ur, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax,
-                        fresh_start(N, nc, u_lo, u_hi))
-    outer, inner = result.outer_iterations + r.outer_iterations, result.inner_iterations + r.inner_iterations
-    if r.status == STATUS_NUMERICAL or not r.max_constraint < 0.0:
-        relax[:] = 0.0
-        return with_iterations(result, outer, inner)
-    X[:], U[:], Sigma[:] = Xr, Ur, Sr
-    unrelaxed = belief_and_constraints(X, U, belief, obstacles, settings, Sr, cons, work, timer)
-    return Result(status=STATUS_RECOVERED, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
-                  barrier_cost=r.barrier_cost, max_constraint=unrelaxed, barrier_t=r.barrier_t, backoffs=r.backoffs,
-                  final_backoff=r.final_backoff)
-
-
-@njit(cache=True)
-def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
-    """Algorithm 1 from the warm start, with the documented way out of an infeasible start (notes N19-N20, N30).
-
-    ``U1``: a second warm start (the previous plan followed in closed loop, notes N25), or an empty
-    ``(0, 2)`` array; ``U1`` is taken when its plan is strictly feasible or less violating than ``U0``'s.
-
-    Algorithm 1 asks for a feasible initial control sequence, which closed-loop replanning cannot
-    promise.  (1) From an infeasible start the relaxed barrier pulls the plan inside.  (2) If the
-    result is still infeasible, Algorithm 1 runs again from zero controls (a cold start) and then,
-    if need be, from a braking sequence that starts less violating; the least violating plan is
-    returned with the iterations of every run.  (3) With ``settings.recover`` that plan is recovered
-    within the least relaxation (`recover`), and ``relax`` (``(N+1, nc)``, zeros otherwise) receives
-    the relaxation.  Either way the caller gets controls and a status.
-    """
-    relax[:] = 0.0
-    N, nc = U0.shape[0], n_state_constraints(obstacles)
-    start = fresh_start(N, nc, u_lo, u_hi)
-    if U1.shape[0] == N:
-        tracked = evaluate_start(x0, U1, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer)
-        if tracked.cmax < 0.0 or tracked.cmax < start_violation(x0, U0, belief, obstacles, u_lo, u_hi, settings, timer):
-            U0, start = U1, tracked
-    result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
-                             relax, start)
-    if settings.penalty != BARRIER:
-        return result
-    if result.status == STATUS_INFEASIBLE and settings.t_strong < settings.t0 and result.barrier_t < settings.t0:
-        # notes N25: the strong phase I found no feasible plan, and its least violating plan brakes;
-        # the least violating plan is sought from the warm start at t0 instead
-        again = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings), X, U, Sigma,
-                                timer, relax, fresh_start(N, nc, u_lo, u_hi))
-        result = with_iterations(again, result.outer_iterations + again.outer_iterations,
-                                 result.inner_iterations + again.inner_iterations)
-    Ub, Xb, Sb = np.empty_like(U), np.empty_like(X), np.empty_like(Sigma)
-    for attempt in range(2):
-        if result.status != STATUS_INFEASIBLE:
-            return result
-        if attempt == 0:
-            Ub[:] = 0.0                                         # a cold start
-        else:
-            braking_sequence(x0, u_lo, u_hi, settings.dt, settings.wheelbase, Ub)
-            if start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer) >= result.max_constraint:
-                break  # braking is no better a start: keep the least-violating plan found
-        retry = cilqg_algorithm(x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings),
-                                Xb, Ub, Sb, timer, relax, fresh_start(N, nc, u_lo, u_hi))
-        outer = result.outer_iterations + retry.outer_iterations
-        inner = result.inner_iterations + retry.inner_iterations
-        if retry.max_constraint < result.max_constraint:
-            X[:], U[:], Sigma[:] = Xb, Ub, Sb
-            result = retry
-        result = with_iterations(result, outer, inner)
-    if result.status == STATUS_INFEASIBLE and settings.recover:
-        result = recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, result, relax)
-    return result
-
-
-@njit(cache=True)
-def _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
-    return plan(x0, U0, U1, ref, Qk, Rm, Belief(*belief), Obstacles(*obstacles), u_lo, u_hi, Settings(*settings),
-                X, U, Sigma, Timer(*timer), relax)
-
-
-def run_plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax):
-    """`plan` called from Python; returns its `Result`.
-
-    The named tuples cross into numba as plain tuples and are named again inside: numba types a
-    plain tuple in its C dispatcher but a named tuple in Python, some microseconds a call.
-    """
-    return _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, tuple(belief), tuple(obstacles), u_lo, u_hi, tuple(settings),
-                           X, U, Sigma, tuple(timer), relax)

@@ -111,6 +111,7 @@ def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger
     from dataclasses import replace
     from cilqg import solver as K
     from cilqg.guess import track
+    from cilqg.infeasible import run_plan
     from cilqg.problem import control_bounds, get_method, kernel_belief, kernel_settings
     m = get_method("cilqg")
     outer = {"t0/mu": 0, "t0": 0}
@@ -134,7 +135,7 @@ def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger
         starts += 1
         for name, s in (("t0/mu", warm), ("t0", warm._replace(t_strong=warm.t0))):
             X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
-            r = K.run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, *args, s, X, U, S, timer(False),
+            r = run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, *args, s, X, U, S, timer(False),
                            np.empty((N + 1, nc)))
             outer[name] += r.outer_iterations
             if name == "t0/mu" and r.status == K.STATUS_CONVERGED:
@@ -344,6 +345,7 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
     Algorithm 1 leaves only a little per outer iteration, so it ends at max_iterations far above
     what a cold start reaches.  `solve` then also runs the cold starts and keeps the better plan."""
     from cilqg import solver as K
+    from cilqg.infeasible import run_plan
     from cilqg.problem import get_method, kernel_settings
     m = get_method(method)
     found = 0
@@ -357,7 +359,7 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
         U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, np.empty((N + 1, 4)),
                    np.empty((N, 2)))[1]
         X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
-        alone = K.run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, kernel_belief(problem),
+        alone = run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, kernel_belief(problem),
                            problem.obstacle_arrays(), u_lo, u_hi, kernel_settings(problem, m, warm=True), X, U, S,
                            timer(False), np.empty((N + 1, len(problem.constraint_names()))))
         if alone.status != K.STATUS_MAX_ITER:
@@ -365,11 +367,39 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
         found += 1
         plan = solve(problem, method, warm_start=U0, warm_states=X0)
         cold = solve(problem, method)
-        assert plan.starts >= 2 and plan.outer_iterations > alone.outer_iterations
+        # compared with the cold starts; their runs that the warm start's way out already made are
+        # not made again (`infeasible.cold_run`), so the iterations can stay those of the warm start
+        assert plan.starts >= 2 and plan.outer_iterations >= alone.outer_iterations
         assert plan.cost <= alone.cost
         if cold.status == "converged" and cold.max_constraint < 0.0 and not cold.blocked:
             assert plan.status == "converged" and plan.cost <= cold.cost + 1e-9
     assert found >= 1  # the closed loop of this episode does run into such a replan
+
+
+@pytest.mark.parametrize("method", ["cilqg", "cilqg-cl"])
+def test_a_solve_makes_each_cold_run_once(method, monkeypatch):
+    """Notes N29: a warm start whose way out (N20) ran Algorithm 1 from zero controls and from the
+    braking sequence, and which is then compared with the cold starts, needs those runs again.  A
+    solve makes each once (`infeasible.ColdRuns`): against a solve that makes them again for every
+    start, the same plans bit for bit, in fewer inner iterations."""
+    import cilqg.problem as P
+    from cilqg.infeasible import run_plan
+
+    def unshared(*args):  # every start its own cold runs, as if nothing were kept
+        return run_plan(*args[:-1], None)
+
+    fewer = 0
+    for problem, U0, X0 in _closed_loop_problems("two-static", method, 3, 40):
+        shared = solve(problem, method, warm_start=U0, warm_states=X0)
+        with monkeypatch.context() as mp:
+            mp.setattr(P, "run_plan", unshared)
+            again = solve(problem, method, warm_start=U0, warm_states=X0)
+        assert (shared.status, shared.starts, shared.blocked_by) == (again.status, again.starts, again.blocked_by)
+        for a, b in ((shared.states, again.states), (shared.controls, again.controls), (shared.cov, again.cov)):
+            assert np.array_equal(a, b)
+        assert shared.inner_iterations <= again.inner_iterations
+        fewer += shared.inner_iterations < again.inner_iterations
+    assert fewer >= 1  # the episode has such replans
 
 
 @pytest.mark.slow

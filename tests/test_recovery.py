@@ -15,7 +15,7 @@ import cilqg.solver as K
 from cilqg.timing import timer
 from cilqg.belief import COV_PRIOR, covariance_along
 from cilqg.model import rollout
-from cilqg.solver import RECOVERY_INSET, RECOVERY_SLACK
+from cilqg.infeasible import RECOVERY_INSET, RECOVERY_SLACK, recover
 from montecarlo.loop import episode
 from montecarlo.records import EpisodeResult, StepRecord
 from montecarlo.results.stats import summarize
@@ -64,13 +64,13 @@ def _constraint_values(problem, X, Sigma):
 
 
 def _recover(problem, least):
-    """`solver.recover` of the infeasible plan ``least``: ``(result, X, U, Sigma, relax)``."""
+    """`infeasible.recover` of the infeasible plan ``least``: ``(result, X, U, Sigma, relax)``."""
     N, nc = problem.horizon, len(problem.constraint_names())
     u_lo, u_hi = P.control_bounds(problem, CL)
     X, U, Sigma, relax = least.states.copy(), least.controls.copy(), least.cov.copy(), np.empty((N + 1, nc))
     given = K.Result(K.STATUS_INFEASIBLE, least.outer_iterations, least.inner_iterations, least.cost, 0.0,
                      least.max_constraint, least.barrier_t, 0, False)
-    r = K.recover(np.asarray(problem.x0, float), problem.ref, problem.Q, problem.R, P.kernel_belief(problem),
+    r = recover(np.asarray(problem.x0, float), problem.ref, problem.Q, problem.R, P.kernel_belief(problem),
                   problem.obstacle_arrays(), u_lo, u_hi, P.kernel_settings(problem, CL, warm=True), X, U, Sigma,
                   timer(False), given, relax)
     return r, X, U, Sigma, relax
