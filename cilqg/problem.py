@@ -240,7 +240,8 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     feasible or less violating than ``warm_start`` applied open loop.  A cold start whose zero-control rollout and reference run into
     a static obstacle's margin also tries the detours around it (``detour``, `guess.detours`, notes
     N26) and keeps the best plan: one that gets past the obstacles, converged,
-    feasible, then of least tracking cost; its iterations and time are those of all the starts.
+    feasible, then of least tracking cost; its iterations and time are those of all the starts (a cold
+    run that several starts need is made once, `infeasible.ColdRuns`).
     A warm start that ends at ``max_iterations``, or whose plan does not get past an obstacle, is
     compared in the same way with the cold starts (notes N29): a shifted plan can sit in a slow
     basin (a crawl after phase I or a braking fallback) that the outer loop leaves only a little
