@@ -61,7 +61,7 @@ def cold_runs(N):
 @njit(cache=True)
 def is_cold_zero_start(U0, U1, settings):
     """The run from ``U0`` is the cold run from zero controls: no second start, the cold schedule."""
-    if U1.shape[0] == U0.shape[0] or settings.t0_feasible != settings.t0 or settings.t_strong != settings.t0:
+    if U1.shape[0] == U0.shape[0] or settings != cold_start(settings):
         return False
     for k in range(U0.shape[0]):
         for i in range(NU):

@@ -136,7 +136,7 @@ def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger
         for name, s in (("t0/mu", warm), ("t0", warm._replace(t_strong=warm.t0))):
             X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
             r = run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, *args, s, X, U, S, timer(False),
-                           np.empty((N + 1, nc)))
+                         np.empty((N + 1, nc)))
             outer[name] += r.outer_iterations
             if name == "t0/mu" and r.status == K.STATUS_CONVERGED:
                 assert r.max_constraint < 0.0 and r.barrier_t == warm.t_max
@@ -360,8 +360,8 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
                    np.empty((N, 2)))[1]
         X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
         alone = run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, kernel_belief(problem),
-                           problem.obstacle_arrays(), u_lo, u_hi, kernel_settings(problem, m, warm=True), X, U, S,
-                           timer(False), np.empty((N + 1, len(problem.constraint_names()))))
+                         problem.obstacle_arrays(), u_lo, u_hi, kernel_settings(problem, m, warm=True), X, U, S,
+                         timer(False), np.empty((N + 1, len(problem.constraint_names()))))
         if alone.status != K.STATUS_MAX_ITER:
             continue
         found += 1

@@ -71,8 +71,8 @@ def _recover(problem, least):
     given = K.Result(K.STATUS_INFEASIBLE, least.outer_iterations, least.inner_iterations, least.cost, 0.0,
                      least.max_constraint, least.barrier_t, 0, False)
     r = recover(np.asarray(problem.x0, float), problem.ref, problem.Q, problem.R, P.kernel_belief(problem),
-                  problem.obstacle_arrays(), u_lo, u_hi, P.kernel_settings(problem, CL, warm=True), X, U, Sigma,
-                  timer(False), given, relax)
+                problem.obstacle_arrays(), u_lo, u_hi, P.kernel_settings(problem, CL, warm=True), X, U, Sigma,
+                timer(False), given, relax)
     return r, X, U, Sigma, relax
 
 

@@ -78,7 +78,7 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
     solve(problem, method, warm_start=shift(first.controls), warm_states=shift_states(first.states, problem.dt))
     results = [run_episode(scenario, method, i, seed, keep_plans=False) for i in range(episodes)]
     steps = [s for r in results for s in r.steps]
-    wall_ms = 1e3 * sum(r.elapsed_s for r in results)
+    wall_ms, n_steps = 1e3 * sum(r.elapsed_s for r in results), max(len(steps), 1)
     status = np.array([s.status for s in steps], dtype=object)
     ms = np.array([s.solve_ms for s in steps], float)
     outer = np.array([s.outer_iterations for s in steps], float)
@@ -99,6 +99,5 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
             "cold_mean_ms": cold["mean_ms"], "cold_median_ms": cold["median_ms"],
             "cold_outer_iterations": cold["outer_iterations"], "cold_inner_iterations": cold["iterations"],
             "ratio_to_cold": None if mean_ms is None else mean_ms / cold["mean_ms"],
-            "step_ms": wall_ms / max(len(steps), 1),
-            "outside_solver_ms": (wall_ms - float(ms[solved].sum())) / max(len(steps), 1),
+            "step_ms": wall_ms / n_steps, "outside_solver_ms": (wall_ms - float(ms[solved].sum())) / n_steps,
             "episode_s": wall_ms / 1e3 / episodes}
