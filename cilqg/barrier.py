@@ -25,7 +25,7 @@ The kernels take the penalty's parameters as one `Penalty`.
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 BARRIER = 0  # relaxed log barrier, weight 1/t
 SOFT = 1     # quadratic hinge, weight w
@@ -40,7 +40,7 @@ class Penalty(NamedTuple):
     weight: float  # SOFT: the weight w of w max(0, c)^2
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def constraint_cost(c, penalty):
     """``(value, d value/dc, d^2 value/dc^2)`` of the cost of one constraint value ``c``."""
     t, delta, weight = penalty.t, penalty.delta, penalty.weight

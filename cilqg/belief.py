@@ -8,7 +8,7 @@ inner loop; that is why the outer loop of Algorithm 1 recomputes it (notes N3).
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .linalg import sandwich, sandwich_noise, spd_inverse, symmetrize
 from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed, speed_jacobians
@@ -31,7 +31,7 @@ class Belief(NamedTuple):
     sigma_v: np.ndarray  # (4, 4) measurement noise Sigma_v of m
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
     """`eq:KF_prior`: ``Sigma^p = A Sigma^m A^T + W Sigma_w W^T``."""
     sandwich(A, Sigma_m, out, tmp4)
@@ -41,7 +41,7 @@ def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
             out[i, j] += wsw[i, j]
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
     """`eq:KF_measurement` (notes N1) for ``H = I``, the measurement model of `model.measurement_jacobians`.
 
@@ -71,13 +71,13 @@ def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
     return True
 
 
-@njit(cache=True)
+@njit
 def kalman_update_call(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
     """`kalman_update_identity` called rather than inlined (one compiled copy where it is used twice)."""
     return kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
     """``out = (I - K H) dSigma^p (I - K H)^T + K dR K^T`` with ``dR = 2 v Sigma_v`` (tangent of
     eq:KF_measurement; the Joseph form is stationary in ``K`` at the optimal gain)."""
@@ -88,7 +88,7 @@ def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
             out[i, j] += two_v * t2[i, j]
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def _store(dst, k, src):
     """``dst[k] = src`` for a ``(4, 4)`` block (no row view)."""
     for i in range(NX):
@@ -96,14 +96,14 @@ def _store(dst, k, src):
             dst[k, i, j] = src[i, j]
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def _copy(dst, src):
     for i in range(NX):
         for j in range(NX):
             dst[i, j] = src[i, j]
 
 
-@njit(cache=True)
+@njit
 def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbase, mode, Sigma, dSigma_dv):
     """Algorithm 2 (Variance Propagation): ``Sigma[k]`` for ``k = 0..N`` along the nominal ``(X, U)``.
 
@@ -184,7 +184,7 @@ def covariance_along(problem, states, controls, mode):
     return Sigma
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def tangent_prior(S, dS, A, dA, W, dW, sigma_w, out, t1, t3):
     """``out = A dS A^T + dA S A^T + A S dA^T + dW Sigma_w W^T + W Sigma_w dW^T`` (tangent of eq:KF_prior)."""
     sandwich(A, dS, out, t1)

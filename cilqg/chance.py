@@ -15,7 +15,7 @@ Algorithm 3 linearizes each at the nominal state, ``G = dg/dx``, ``m = g(x_bar) 
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .geometry import polygon_distance
 from .model import NX
@@ -32,13 +32,13 @@ class Obstacles(NamedTuple):
     mov_margin: np.ndarray   # (M,) safety margin eta_j of each moving obstacle
 
 
-@njit(cache=True)
+@njit
 def n_state_constraints(obstacles):
     """Number of state constraints: one per polygon, one per moving obstacle, and the speed bound."""
     return obstacles.poly_nv.shape[0] + obstacles.mov_margin.shape[0] + 1
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def state_constraints(x, k, obstacles, g, dg, extra_cov, tighten):
     """Values ``g[i]``, gradients ``dg[i] = dg_i/dx`` at ``x``; ``extra_cov[i]`` the 2x2 obstacle
     position covariance added to the ego's; ``tighten[i]`` whether it is a chance constraint."""
@@ -69,13 +69,13 @@ def state_constraints(x, k, obstacles, g, dg, extra_cov, tighten):
     tighten[i] = False
 
 
-@njit(cache=True)
+@njit
 def state_constraints_call(x, k, obstacles, g, dg, extra_cov, tighten):
     """`state_constraints` called rather than inlined (one compiled copy for central differences)."""
     state_constraints(x, k, obstacles, g, dg, extra_cov, tighten)
 
 
-@njit(cache=True)
+@njit
 def tightening(G, Sigma, extra_cov, z):
     """``gamma = Phi^-1(p) sqrt(G (Sigma + Sigma_obs) G^T)`` (`eq:calculate-gamma`)."""
     s = 0.0
@@ -88,7 +88,7 @@ def tightening(G, Sigma, extra_cov, z):
     return z * np.sqrt(max(s, 0.0))
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def _row_forms(G, i, Sigma, dSigma, E):
     """``G_i (Sigma + Sigma_obs) G_i^T`` (summed as in `tightening`) and ``G_i dSigma G_i^T`` for row ``i``."""
     s, ds = 0.0, 0.0
@@ -102,7 +102,7 @@ def _row_forms(G, i, Sigma, dSigma, E):
     return s, ds
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def chance_constraint(xbar, k, Sigma, dSigma_dv, z, obstacles, G, m, gamma, dgamma_dv, extra, tighten, g):
     """Algorithm 3 (Chance-Constraint) at step ``k``: ``G``, ``m``, ``gamma`` of every state constraint.
 

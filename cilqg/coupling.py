@@ -21,7 +21,7 @@ The refinement (`cilqg.refine`) runs iLQR on that model; the KKT test (`cilqg.kk
 constraints' gradients from it (`constraint_gradient`, the adjoint of the linearized recursion).
 """
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .belief import COV_CLOSED, COV_PRIOR, covariance_along, kalman_prior, kalman_update_call
 from .chance import chance_constraint, state_constraints_call
@@ -34,14 +34,14 @@ PJ = np.array([0, 1, 2, 3, 1, 2, 3, 2, 3, 3])
 FD_STEP = 1e-6  # relative step of the central differences of Algorithm 2's step and the constraint gradients
 
 
-@njit(cache=True)
+@njit
 def step_scratch():
     """The scratch arrays of `belief_step`, allocated once per caller."""
     return (np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW)), np.empty((8, NX, NX)),
             np.empty((NX, NW)))
 
 
-@njit(cache=True)
+@njit
 def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, floor, out, K1, K2, A, scratch):
     """Algorithm 2's step from the covariance ``S`` the constraints use at step ``k`` to the next, ``out``.
 
@@ -70,7 +70,7 @@ def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, f
     return ok
 
 
-@njit(cache=True)
+@njit
 def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, T, D):
     """``T[k]`` ``(10, 10)`` and ``D[k]`` ``(10, 6)`` of ``ds_{k+1} = T_k ds_k + D_k [dx_k; du_k]`` along the
     nominal ``(X, U)`` with its covariances ``Sigma`` (Algorithm 2 in ``mode``)."""
@@ -114,7 +114,7 @@ def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, 
                 D[k, n, col] = (Sp[PI[n], PJ[n]] - Sm[PI[n], PJ[n]]) / (2.0 * h)
 
 
-@njit(cache=True)
+@njit
 def augmented_constraints(X, Sigma, obstacles, z, backoff, Ga, ma):
     """The state constraints of the refinement: ``c = Ga[k, i] . (x_k, ds_k) + ma[k, i] <= 0`` at ``k = 1..N``."""
     nc = Ga.shape[1]
@@ -142,7 +142,7 @@ def augmented_constraints(X, Sigma, obstacles, z, backoff, Ga, ma):
                 Ga[k, i, NX + n] = w * G[i, PI[n]] * G[i, PJ[n]] * (1.0 if PI[n] == PJ[n] else 2.0)
 
 
-@njit(cache=True)
+@njit
 def position_gradient(x, k, i, Sigma, extra, G, gamma, z, obstacles, xs, g, Gp, Gm, ep, tp, out):
     """``out = d gamma_i / d(px, py)`` at fixed ``Sigma`` (``G`` and ``gamma`` of Algorithm 3 at ``x``):
     ``z^2 G (Sigma + Sigma_obs) (dG/dp)^T / gamma``, ``dG/dp`` a central difference of the constraint
@@ -163,7 +163,7 @@ def position_gradient(x, k, i, Sigma, extra, G, gamma, z, obstacles, xs, g, Gp, 
         out[a] = z * z * s / gamma
 
 
-@njit(cache=True)
+@njit
 def constraint_gradient(Ga, T, D, lam, grad_x, grad_u):
     """``grad_x = dPsi/dX``, ``grad_u = dPsi/dU`` of ``Psi = sum_{k>=1,i} lam[k, i] c_{k,i}``, the chance
     constraints of `augmented_constraints` with ``ds`` of `linearize_belief`: one reverse sweep of the

@@ -8,10 +8,10 @@ the closest edge (inside).  Because ``phi`` is convex outside a convex polygon, 
 lies entirely outside the obstacle.
 """
 import numpy as np
-from numba import njit
+from .jit import njit
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def polygon_distance(px, py, verts, nv):
     """``(phi, dphi/dpx, dphi/dpy)``: signed distance from ``(px, py)`` to the convex CCW polygon
     ``verts[:nv]`` and its gradient.
@@ -56,14 +56,14 @@ def polygon_distance(px, py, verts, nv):
     return best, gx, gy
 
 
-@njit(cache=True)
+@njit
 def polygon_signed_distance(px, py, verts, nv, grad):
     """Signed distance from ``(px, py)`` to the convex CCW polygon ``verts[:nv]``; ``grad`` gets its gradient."""
     phi, grad[0], grad[1] = polygon_distance(px, py, verts, nv)
     return phi
 
 
-@njit(cache=True)
+@njit
 def _distances(points, verts, phi, grad):
     for v in range(points.shape[0]):
         phi[v], grad[v, 0], grad[v, 1] = polygon_distance(points[v, 0], points[v, 1], verts, verts.shape[0])

@@ -24,7 +24,7 @@ across it a curvature ``kappa = kappa_r - e_lat / l^2 - 2 e_theta / l`` over the
 strictly inside the tightened control bounds.
 """
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .belief import COV_NONE, covariance_along
 from .geometry import polygon_distance
@@ -34,7 +34,7 @@ TAU = 1.0     # [s] time constant of the tracking feedback
 INSET = 1e-3  # the controls stay this share of the bound's range inside it: a barrier start is strictly feasible
 
 
-@njit(cache=True)
+@njit
 def track(x0, Xr, Ur, u_lo, u_hi, dt, wheelbase, X, U):
     """Roll the model out from ``x0`` under the feedback law of the module docstring following the
     states ``Xr`` (N+1, 4) with feedforward controls ``Ur`` (N, 2); the controls into ``U``, the
@@ -66,7 +66,7 @@ DETOUR_RAMP = 8.0       # [m] least length of a detour's lateral ramp (or twice 
 NEAR_REFERENCE = 1.0    # [m] an obstacle whose margin comes this near the reference is on the way
 
 
-@njit(cache=True)
+@njit
 def margins_entered(points, verts, nv, margin):
     """``(P,)`` bool: whether any of the positions ``points`` (K, 2+) lies inside polygon ``i``'s
     margin (signed distance < ``margin[i]``)."""
@@ -79,7 +79,7 @@ def margins_entered(points, verts, nv, margin):
     return out
 
 
-@njit(cache=True)
+@njit
 def _in_the_way(x0, ref, verts, nv, margin, dt, wheelbase):
     """`obstacles_in_the_way` on arrays, in one call: the zero-control rollout enters polygon ``i``
     and the reference its margin (steps 1..N)."""
@@ -116,7 +116,7 @@ def reference_frame(problem, points):
     return s, along, lateral
 
 
-@njit(cache=True)
+@njit
 def _reference_frame(ref, points, s, along, lateral):
     """`reference_frame` on arrays, into ``s``, ``along``, ``lateral``."""
     s[0] = 0.0

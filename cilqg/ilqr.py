@@ -16,7 +16,7 @@ fused rollout-and-cost of the line search gives exactly the cost `evaluate` give
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .barrier import BARRIER, constraint_cost
 from .model import NU, NX, advance, jacobians_at
@@ -36,7 +36,7 @@ class Constraints(NamedTuple):
     u_hi: np.ndarray   # (2,)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def state_constraint_value(G, m, gamma, k, i, x):
     """``c = G[k, i] x + m[k, i] + gamma[k, i]`` for the state ``x`` (a 4-tuple); ``<= 0`` when satisfied."""
     c = m[k, i] + gamma[k, i]
@@ -45,14 +45,14 @@ def state_constraint_value(G, m, gamma, k, i, x):
     return c
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def control_bound_values(U, k, i, u_lo, u_hi):
     """``(u_k,i - u_hi,i, u_lo,i - u_k,i)``, each ``<= 0`` when satisfied; for ``i = 0, 1`` these are the
     constraints ``problem.CONTROL_CONSTRAINT_NAMES`` in order."""
     return U[k, i] - u_hi[i], u_lo[i] - U[k, i]
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def tracking_cost(J, X, k, ref, Qk):
     """``J + (x_k - r_k)^T Q_k (x_k - r_k)``."""
     for a in range(NX):
@@ -62,7 +62,7 @@ def tracking_cost(J, X, k, ref, Qk):
     return J
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def state_constraint_cost(J, cmax, X, k, cons, penalty):
     """``J`` plus the cost of each state constraint value ``c_i`` at step ``k``; ``max(cmax, c_i)``."""
     G, m, gamma = cons.G, cons.m, cons.gamma
@@ -74,7 +74,7 @@ def state_constraint_cost(J, cmax, X, k, cons, penalty):
     return J, cmax
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def control_weight_cost(J, U, k, Rm):
     """``J + u_k^T R u_k``."""
     for a in range(NU):
@@ -83,7 +83,7 @@ def control_weight_cost(J, U, k, Rm):
     return J
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def control_cost(J, cmax, U, k, Rm, cons, penalty):
     """``J + u_k^T R u_k`` plus the cost of the bounds of `control_bound_values`; their max."""
     u_lo, u_hi = cons.u_lo, cons.u_hi
@@ -96,7 +96,7 @@ def control_cost(J, cmax, U, k, Rm, cons, penalty):
     return J, cmax
 
 
-@njit(cache=True)
+@njit
 def evaluate(X, U, ref, Qk, Rm, cons, penalty):
     """Total cost of the plan ``(X, U)`` and the largest constraint value ``max c`` over it."""
     N = U.shape[0]
@@ -111,7 +111,7 @@ def evaluate(X, U, ref, Qk, Rm, cons, penalty):
     return J, cmax
 
 
-@njit(cache=True)
+@njit
 def plan_tracking_cost(X, U, ref, Qk, Rm):
     """The tracking cost `eq:test_cost_function` of the plan ``(X, U)`` (notes N16), without any
     constraint cost: ``sum_{k=0..N} (x_k - r_k)^T Q_k (x_k - r_k) + sum_{k=0..N-1} u_k^T R u_k``,
@@ -127,7 +127,7 @@ def plan_tracking_cost(X, U, ref, Qk, Rm):
     return J
 
 
-@njit(cache=True)
+@njit
 def max_constraint(X, U, cons):
     """Largest constraint value of the plan ``(X, U)`` (``< 0``: strictly feasible)."""
     G, m, gamma, u_lo, u_hi = cons.G, cons.m, cons.gamma, cons.u_lo, cons.u_hi
@@ -143,14 +143,14 @@ def max_constraint(X, U, cons):
     return cmax
 
 
-@njit(cache=True)
+@njit
 def linearize(X, U, dt, wheelbase, A, B, W):
     """``A_k, B_k`` (and ``W_k``) along the nominal, `eq:linearize` / `eq:coefficient`."""
     for k in range(U.shape[0]):
         jacobians_at(X[k, 2], X[k, 3], U[k, 0], U[k, 1], dt, wheelbase, A, B, W, k)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def state_cost_derivatives(x, k, ref, Qk, G, m, gamma, penalty, lx, lxx):
     """``l_x``, ``l_xx`` of the stage cost at ``x_k``: tracking plus the costs of the state constraints
     ``G[k] x + m[k] + gamma[k]`` (notes N13)."""
@@ -174,7 +174,7 @@ def state_cost_derivatives(x, k, ref, Qk, G, m, gamma, penalty, lx, lxx):
                 lxx[a, b] += d2 * ga * G[k, i, b]
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def control_cost_derivatives(U, k, Rm, u_lo, u_hi, penalty, lu, luu):
     """``l_u``, ``l_uu`` of the stage cost at ``u_k``: the control weight and the costs of the control
     bounds (their ``G`` is ``+-e_i``)."""
@@ -190,7 +190,7 @@ def control_cost_derivatives(U, k, Rm, u_lo, u_hi, penalty, lu, luu):
         luu[a, a] += d2h + d2l
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def gains_and_value(n, k, Qx, Qxx, Qux, Qu, Quu, rho, kff, Kfb, Vx, Vxx):
     """The gains of step ``k`` and the value function before it, from the blocks of ``Q`` for a state of
     dimension ``n`` (`backward_pass`; the refinement's augmented state, `cilqg.refine`):
@@ -241,7 +241,7 @@ def gains_and_value(n, k, Qx, Qxx, Qux, Qu, Quu, rho, kff, Kfb, Vx, Vxx):
     return True, dV1, dV2
 
 
-@njit(cache=True)
+@njit
 def backward_pass(X, U, A, B, ref, Qk, Rm, cons, penalty, rho, kff, Kfb):
     """Riccati recursion of `eq:backward-definition` with notes N14.
 
@@ -307,7 +307,7 @@ def backward_pass(X, U, A, B, ref, Qk, Rm, cons, penalty, rho, kff, Kfb):
     return True, dV1, dV2
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def feedback_control(X, U, kff, Kfb, alpha, k, Xn, Un):
     """``Un[k] = u_bar_k + alpha k_k + K_k (xn_k - x_bar_k)`` (notes N15)."""
     for i in range(NU):
@@ -317,7 +317,7 @@ def feedback_control(X, U, kff, Kfb, alpha, k, Xn, Un):
         Un[k, i] = s
 
 
-@njit(cache=True)
+@njit
 def forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, Xn, Un):
     """Roll out ``u_k = u_bar_k + alpha k_k + K_k (x_k - x_bar_k)`` (notes N15)."""
     for a in range(NX):
@@ -327,7 +327,7 @@ def forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, Xn, Un):
         advance(Xn, Un, k, dt, wheelbase)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, dt, wheelbase, stop_infeasible, Xn, Un):
     """`forward_pass` fused with `evaluate` of the new plan: ``(J, cmax)`` of ``(Xn, Un)``.
 
@@ -353,7 +353,7 @@ def forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, dt, whee
     return state_constraint_cost(J, cmax, Xn, N, cons, penalty)
 
 
-@njit(cache=True)
+@njit
 def line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, cons, penalty, dt, wheelbase, max_steps,
                 Xn, Un):
     """Backtracking on ``alpha = 1, 1/2, ...`` (the paper's ``u_bar := alpha u*``, notes N15).

@@ -5,7 +5,7 @@ a status."""
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .barrier import BARRIER
 from .belief import Belief
@@ -18,7 +18,7 @@ from .solver import (STATUS_INFEASIBLE, STATUS_NUMERICAL, STATUS_RECOVERED, Resu
 from .timing import Timer
 
 
-@njit(cache=True)
+@njit
 def braking_sequence(x0, u_lo, u_hi, dt, wheelbase, U):
     """Decelerate within the (tightened) bound to a crawl, wheels straight: the feasibility fallback (notes N20)."""
     x, xn, w = x0.copy(), np.empty(NX), np.zeros(2)
@@ -58,7 +58,7 @@ def cold_runs(N):
                     np.zeros((2, N, NU)), np.zeros((2, N + 1, NX, NX)))
 
 
-@njit(cache=True)
+@njit
 def is_cold_zero_start(U0, U1, settings):
     """The run from ``U0`` is the cold run from zero controls: no second start, the cold schedule."""
     if U1.shape[0] == U0.shape[0] or settings != cold_start(settings):
@@ -70,7 +70,7 @@ def is_cold_zero_start(U0, U1, settings):
     return True
 
 
-@njit(cache=True)
+@njit
 def cold_run(which, x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs):
     """Algorithm 1 from the cold start ``Ub`` (``which``: ``ZERO`` or ``BRAKING``) on the cold schedule,
     unrelaxed.  Made once per solve (``runs``); asked again, it gives the same plan, bit for bit,
@@ -91,7 +91,7 @@ def cold_run(which, x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     return r
 
 
-@njit(cache=True)
+@njit
 def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, result, relax):
     """Notes N30.  Recover the least violating plan ``(X, U)`` of an infeasible ``result``: relax each
     tightened state constraint it violates by that violation, and solve within the relaxation.
@@ -134,7 +134,7 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
                   final_backoff=r.final_backoff)
 
 
-@njit(cache=True)
+@njit
 def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs):
     """Algorithm 1 from the warm start, with the documented way out of an infeasible start (notes N19-N20, N30).
 
@@ -197,7 +197,7 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     return result
 
 
-@njit(cache=True)
+@njit
 def _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax,
                     runs):
     return plan(x0, U0, U1, ref, Qk, Rm, Belief(*belief), Obstacles(*obstacles), u_lo, u_hi, Settings(*settings),

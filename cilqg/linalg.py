@@ -5,12 +5,12 @@ and ``np.linalg`` several times over on these tiny blocks: no temporaries, no BL
 unrolls them.
 """
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .model import NW, NX
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def sandwich(A, S, out, tmp):
     """``out = A S A^T`` for ``A (4, 4)``, ``S (4, 4)`` (``tmp`` is a 4x4 scratch)."""
     for i in range(NX):
@@ -27,7 +27,7 @@ def sandwich(A, S, out, tmp):
             out[i, j] = s
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def sandwich_noise(W, S, out, tmp):
     """``out = W S W^T`` for ``W (4, 2)``, ``S (2, 2)`` (``tmp`` is a 4x2 scratch)."""
     for i in range(NX):
@@ -44,7 +44,7 @@ def sandwich_noise(W, S, out, tmp):
             out[i, j] = s
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def symmetrize(S):
     for i in range(NX):
         for j in range(i + 1, NX):
@@ -53,7 +53,7 @@ def symmetrize(S):
             S[j, i] = a
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def spd_inverse(S, out, L):
     """``out = S^{-1}`` for a symmetric positive definite 4x4 ``S`` by Cholesky (``L`` is scratch).
 

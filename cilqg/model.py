@@ -31,7 +31,7 @@ keep the per-step loops (here and in `belief`, `chance`, `ilqr`) fast on these t
   reference count update at every read.
 """
 import numpy as np
-from numba import njit
+from .jit import njit
 
 NX = 4  # px, py, v, theta
 NU = 2  # a, delta
@@ -40,7 +40,7 @@ NW = 2  # w_a, w_kappa
 _SERIES = 1e-2  # |phi| below which S, C and their derivatives use their Taylor series
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def arc_factors(phi):
     """``S = sin(phi)/phi``, ``C = (1-cos(phi))/phi`` and their derivatives ``S'``, ``C'``."""
     if abs(phi) < _SERIES:
@@ -58,13 +58,13 @@ def arc_factors(phi):
     return s, c, ds, dc
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def curvature(delta, wheelbase):
     """``kappa(delta) = tan(delta) / L``."""
     return np.tan(delta) / wheelbase
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def arc_step(px, py, v, theta, acc, k, dt):
     """`eq:model` on scalars: the state after one step with acceleration ``acc``, curvature ``k``."""
     d = v * dt + 0.5 * acc * dt * dt
@@ -74,21 +74,21 @@ def arc_step(px, py, v, theta, acc, k, dt):
     return px + d * (ct * s - st * c), py + d * (st * s + ct * c), v + acc * dt, theta + phi
 
 
-@njit(cache=True)
+@njit
 def dynamics(x, u, w, dt, wheelbase, out):
     """``out = f(x, u, w)``, one step of `eq:model` (notes N5)."""
     out[0], out[1], out[2], out[3] = arc_step(x[0], x[1], x[2], x[3], u[0] + w[0],
                                               curvature(u[1], wheelbase) + w[1], dt)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def advance(X, U, k, dt, wheelbase):
     """``X[k+1] = f(X[k], U[k], 0)`` in place along a trajectory."""
     X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = arc_step(
         X[k, 0], X[k, 1], X[k, 2], X[k, 3], U[k, 0], curvature(U[k, 1], wheelbase), dt)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def arc_terms(v, theta, a, delta, dt, wheelbase):
     """Terms shared by the Jacobians at ``w = 0``: ``k, d, phi, cos theta, sin theta`` and
     ``P = cos(theta) S - sin(theta) C``, ``Qy = sin(theta) S + cos(theta) C`` with their
@@ -101,7 +101,7 @@ def arc_terms(v, theta, a, delta, dt, wheelbase):
     return k, d, phi, ct, st, ct * s - st * c, st * s + ct * c, ct * ds - st * dc, st * ds + ct * dc
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j):
     """``A[j] = df/dx``, ``B[j] = df/du``, ``W[j] = df/dw`` at ``(v, theta, a, delta)``, ``w = 0``
     (`eq:coefficient`; they do not depend on ``px, py``)."""
@@ -134,7 +134,7 @@ def jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j):
         B[j, i, 1] = W[j, i, 1] * dk_ddelta
 
 
-@njit(cache=True)
+@njit
 def dynamics_jacobians(x, u, dt, wheelbase, A, B, W):
     """``A = df/dx``, ``B = df/du``, ``W = df/dw`` at ``w = 0`` (`eq:coefficient`): `jacobians_at`
     for one state."""
@@ -145,7 +145,7 @@ def dynamics_jacobians(x, u, dt, wheelbase, A, B, W):
     W[:] = W1[0]
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def arc_factors_second(phi):
     """``S''`` and ``C''`` of ``S = sin(phi)/phi``, ``C = (1-cos(phi))/phi`` (series near 0)."""
     if abs(phi) < _SERIES:
@@ -156,7 +156,7 @@ def arc_factors_second(phi):
     return ((2.0 - phi * phi) * sp - 2.0 * phi * cp) / p3, ((phi * phi - 2.0) * cp - 2.0 * phi * sp + 2.0) / p3
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def speed_jacobians(v, theta, a, delta, dt, wheelbase, dA, dW):
     """``dA = dA/dv``, ``dW = dW/dv`` of `eq:coefficient` (Algorithm 2's tangent along the speed).
 
@@ -192,14 +192,14 @@ def speed_jacobians(v, theta, a, delta, dt, wheelbase, dA, dW):
     dW[3, 1] = dt
 
 
-@njit(cache=True)
+@njit
 def measurement(x, m, out):
     """``y = h(x, m) = x + v m`` (notes N2)."""
     for i in range(NX):
         out[i] = x[i] + x[2] * m[i]
 
 
-@njit(cache=True)
+@njit
 def measurement_jacobians(x, H, V):
     """``H = dh/dx = I`` and ``V = dh/dm = v I`` at ``m = 0``."""
     for i in range(NX):
@@ -208,13 +208,13 @@ def measurement_jacobians(x, H, V):
             V[i, j] = x[2] if i == j else 0.0
 
 
-@njit(cache=True)
+@njit
 def measurement_covariance(x, sigma_v, floor, R):
     """``R = V Sigma_v V^T + floor I = v^2 Sigma_v + floor I`` (notes N1-N2)."""
     measurement_covariance_at_speed(x[2], sigma_v, floor, R)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def measurement_covariance_at_speed(v, sigma_v, floor, R):
     """`measurement_covariance` for a state of speed ``v`` (``R`` depends on nothing else)."""
     v2 = v * v
@@ -223,7 +223,7 @@ def measurement_covariance_at_speed(v, sigma_v, floor, R):
             R[i, j] = v2 * sigma_v[i, j] + (floor if i == j else 0.0)
 
 
-@njit(cache=True)
+@njit
 def rollout(x0, U, dt, wheelbase, X):
     """Noise-free forward simulation ``x_{k+1} = f(x_k, u_k, 0)`` from ``x0`` (Algorithm 1, line 1)."""
     for i in range(NX):

@@ -2,10 +2,10 @@
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 
-@njit(cache=True)
+@njit
 def _project(points, s_cum, px, py):
     """Arclength of the closest point of the polyline to ``(px, py)``; the end segments extend."""
     n = points.shape[0] - 1
@@ -26,7 +26,7 @@ def _project(points, s_cum, px, py):
     return best_s
 
 
-@njit(cache=True)
+@njit
 def _sample(points, s_cum, heading, direction, s, pos, h):
     """Positions ``pos`` and headings ``h`` at arclengths ``s`` on the polyline; the end segments extend."""
     last = s_cum.shape[0] - 2

@@ -18,7 +18,7 @@ for its own belief by the check above.  The refined plan is a local optimum of t
 oracle solves (`cilqg.oracle`), up to the barrier's own gap at ``t_max``.
 """
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .barrier import BARRIER, Penalty, constraint_cost
 from .belief import Belief, variance_propagation
@@ -35,7 +35,7 @@ MAX_INNER = 30        # iLQR iterations per outer iteration
 TOL_INNER = 1e-5      # relative cost decrease at which an inner loop stops
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def _constraint(Ga, ma, k, i, x, ds):
     c = ma[k, i]
     for a in range(NX):
@@ -45,7 +45,7 @@ def _constraint(Ga, ma, k, i, x, ds):
     return c
 
 
-@njit(cache=True)
+@njit
 def _stage(X, S, U, k, ref, Qk, Rm, Ga, ma, bounds, penalty):
     """The cost of step ``k`` of the augmented plan and its largest constraint: tracking and control
     terms as in `ilqr.evaluate` (``bounds``: the control bounds), barriers on the augmented constraints."""
@@ -60,7 +60,7 @@ def _stage(X, S, U, k, ref, Qk, Rm, Ga, ma, bounds, penalty):
     return J, cmax
 
 
-@njit(cache=True)
+@njit
 def _rollout_cost(x0, X, Sbar, U, X0, U0, kff, Kfb, alpha, T, D, ref, Qk, Rm, Ga, ma, bounds, penalty, dt,
                   wheelbase, Xn, Sn, Un):
     """The forward pass of the augmented iLQR: ``u_k = u_bar_k + alpha k_k + K_k (xi_k - xi_bar_k)`` about
@@ -100,7 +100,7 @@ def _rollout_cost(x0, X, Sbar, U, X0, U0, kff, Kfb, alpha, T, D, ref, Qk, Rm, Ga
     return J, cmax
 
 
-@njit(cache=True)
+@njit
 def _stage_derivatives(X, Sbar, U, k, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, lz, lzz, lu, luu):
     """``l_xi, l_xixi`` (and ``l_u, l_uu`` for ``k < N``) of step ``k`` at the plan ``(X, Sbar, U)``."""
     lz[:] = 0.0
@@ -123,7 +123,7 @@ def _stage_derivatives(X, Sbar, U, k, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, 
         control_cost_derivatives(U, k, Rm, u_lo, u_hi, penalty, lu, luu)
 
 
-@njit(cache=True)
+@njit
 def _backward(X, Sbar, U, A, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, rho, kff, Kfb):
     """The Riccati recursion of Algorithm 1's backward pass (`ilqr.backward_pass`, notes N14) on the
     augmented state, ``F_xi = [[A, 0], [D_x, T]]``, ``F_u = [B; D_u]``; returns ``(ok, dV1, dV2)``."""
@@ -192,7 +192,7 @@ def _backward(X, Sbar, U, A, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, 
     return True, dV1, dV2
 
 
-@njit(cache=True)
+@njit
 def _inner(x0, X, U, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, dt, wheelbase):
     """iLQR on the augmented model, linearized at the strictly feasible plan ``(X, U)``, which it
     improves in place (the ``A_k, B_k`` of each iteration's own nominal, the belief's ``T, D`` of the
@@ -234,7 +234,7 @@ def _inner(x0, X, U, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, dt, whee
     return it
 
 
-@njit(cache=True)
+@njit
 def _at_plan(X, U, belief, obstacles, u_lo, u_hi, settings, Sigma, dS, Ga, ma):
     """The plan's own belief (Algorithm 2 into ``Sigma``) and its chance constraints to first order
     (`coupling.augmented_constraints` into ``Ga, ma``, no back-off); returns its largest constraint
@@ -245,7 +245,7 @@ def _at_plan(X, U, belief, obstacles, u_lo, u_hi, settings, Sigma, dS, Ga, ma):
     return max_constraint(X, U, Constraints(Ga[:, :, :NX], ma, np.zeros_like(ma), u_lo, u_hi))
 
 
-@njit(cache=True)
+@njit
 def refine(x0, X, U, Sigma, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings):
     """Refine the strictly feasible plan ``(X, U)`` of Algorithm 1 on the belief-coupled problem, in place
     (``Sigma`` receives its belief); returns ``(outer iterations, inner iterations)``.
@@ -288,7 +288,7 @@ def refine(x0, X, U, Sigma, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     return outer, inner
 
 
-@njit(cache=True)
+@njit
 def _refine_of_tuples(x0, X, U, Sigma, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings):
     return refine(x0, X, U, Sigma, ref, Qk, Rm, Belief(*belief), Obstacles(*obstacles), u_lo, u_hi,
                   Settings(*settings))

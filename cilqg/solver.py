@@ -9,7 +9,7 @@ infeasible start.
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .barrier import BARRIER, Penalty
 from .belief import variance_propagation
@@ -101,13 +101,13 @@ class Start(NamedTuple):
 STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_INFEASIBLE, STATUS_NUMERICAL, STATUS_RECOVERED = 0, 1, 2, 3, 4
 STATUS_NAMES = ("converged", "max_iterations", "infeasible", "numerical_failure", "recovered")
 
-@njit(cache=True)
+@njit
 def constraints(N, nc, u_lo, u_hi):
     """Zeroed `Constraints` of ``nc`` state constraints over ``N`` steps, with the control bounds."""
     return Constraints(np.zeros((N + 1, nc, NX)), np.zeros((N + 1, nc)), np.zeros((N + 1, nc)), u_lo, u_hi)
 
 
-@njit(cache=True)
+@njit
 def workspace(N, nc):
     """The `Workspace` of a horizon of ``N`` steps and ``nc`` state constraints."""
     return Workspace(A=np.empty((N, NX, NX)), B=np.empty((N, NX, NU)), W=np.empty((N, NX, NW)),
@@ -118,13 +118,13 @@ def workspace(N, nc):
                      relax=np.zeros((N + 1, nc)))
 
 
-@njit(cache=True)
+@njit
 def fresh_start(N, nc, u_lo, u_hi):
     """A `Start` that Algorithm 1 rolls out and evaluates itself (line 1)."""
     return Start(False, np.inf, constraints(N, nc, u_lo, u_hi), workspace(N, nc))
 
 
-@njit(cache=True)
+@njit
 def evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer):
     """The control sequence ``Ub`` rolled out into ``X`` and through Algorithms 2 and 3 (``Sigma``),
     unrelaxed: how infeasible a start it is, and a `Start` Algorithm 1 resumes from without
@@ -136,14 +136,14 @@ def evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, X, Sigma, ti
     return Start(True, cmax, start.cons, start.work)
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def inner_penalty(settings, t, feasible):
     """The constraint cost of an inner loop at barrier parameter ``t``: the exact log barrier from a
     strictly feasible plan, the relaxed one otherwise (its relaxation is for phase I only)."""
     return Penalty(settings.penalty, t, 0.0 if feasible else settings.delta, settings.weight)
 
 
-@njit(cache=True)
+@njit
 def cold_start(settings):
     """``settings`` with the cold barrier schedule: ``t0`` also from a strictly feasible start."""
     s = settings
@@ -154,7 +154,7 @@ def cold_start(settings):
                     max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty, recover=s.recover)
 
 
-@njit(cache=True)
+@njit
 def ilqr_inner_loop(x0, X, U, ref, Qk, Rm, cons, feasible, settings, t, rho, work, timer):
     """Inner loop of Algorithm 1: iLQR on the barrier-augmented cost with fixed constraints ``cons``;
     ``feasible``: the plan ``(X, U)`` it starts from is strictly feasible for them.
@@ -195,7 +195,7 @@ def ilqr_inner_loop(x0, X, U, ref, Qk, Rm, cons, feasible, settings, t, rho, wor
     return it, J, cmax, rho
 
 
-@njit(cache=True)
+@njit
 def linearize_chance_constraints(X, Sigma, obstacles, settings, cons, work):
     """Algorithm 3 at every step ``k = 1..N`` of the nominal, into ``cons`` (with the speed term of notes N17).
 
@@ -225,7 +225,7 @@ def linearize_chance_constraints(X, Sigma, obstacles, settings, cons, work):
             gamma[k, i] -= relax[k, i]
 
 
-@njit(cache=True)
+@njit
 def belief_and_constraints(X, U, belief, obstacles, settings, Sigma, cons, work, timer):
     """Algorithm 2 then Algorithm 3 along the nominal; returns its largest tightened constraint value."""
     t_lap = tic(timer)
@@ -237,7 +237,7 @@ def belief_and_constraints(X, U, belief, obstacles, settings, Sigma, cons, work,
     return max_constraint(X, U, cons)
 
 
-@njit(cache=True)
+@njit
 def max_change(X, Xprev):
     """``max |X - Xprev|`` over the plan: how far an outer iteration moved it."""
     moved = 0.0
@@ -247,7 +247,7 @@ def max_change(X, Xprev):
     return moved
 
 
-@njit(cache=True)
+@njit
 def back_off(x0, X, U, belief, obstacles, settings, Sigma, cons, work, timer):
     """Notes N18.  The new plan outgrew its own belief: blend its controls with the last feasible plan's
     ``(work.Xprev, work.Uprev)``, ``U = U_prev + beta (U_new - U_prev)`` for ``beta = 1/2, 1/4, ...``,
@@ -271,7 +271,7 @@ def back_off(x0, X, U, belief, obstacles, settings, Sigma, cons, work, timer):
     return cmax
 
 
-@njit(cache=True)
+@njit
 def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, start):
     """Algorithm 1 (CILQG Algorithm), from the control sequence ``U0``; returns its `Result`.
 
@@ -356,7 +356,7 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
                   final_backoff=backed_off)
 
 
-@njit(cache=True)
+@njit
 def start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer):
     """Largest tightened constraint value of the plan of the control sequence ``Ub`` (its rollout,
     Algorithms 2 and 3 along it; not profiled): how infeasible a start it is."""
@@ -365,7 +365,7 @@ def start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer):
                           np.empty((N + 1, NX, NX)), timer).cmax
 
 
-@njit(cache=True)
+@njit
 def with_iterations(r, outer, inner):
     """The `Result` ``r`` with the iteration counts ``outer``, ``inner``."""
     return Result(status=r.status, outer_iterations=outer, inner_iterations=inner, cost=r.cost,

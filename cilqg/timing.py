@@ -3,7 +3,9 @@ it is on and none when it is off."""
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, types
+from numba import types
+
+from .jit import njit
 
 
 class Timer(NamedTuple):
@@ -32,18 +34,18 @@ _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32
 _CLOCK_MONOTONIC = 1
 
 
-@njit(cache=True)
+@njit
 def _now(buf):
     _clock_gettime(_CLOCK_MONOTONIC, buf.ctypes)
     return buf[0] + 1e-9 * buf[1]
 
 
-@njit(cache=True)
+@njit
 def _clock(timer):
     return _now(timer.clock)
 
 
-@njit(cache=True)
+@njit
 def _add_lap(timer, phase, t_start):
     t = _now(timer.clock)
     timer.seconds[phase] += t - t_start
@@ -52,13 +54,13 @@ def _add_lap(timer, phase, t_start):
 
 # tic and lap are inlined so that with profiling off they cost a test of the flag; the clock is
 # read in a call (reading the tuple's arrays in the caller's loops would cost reference counts)
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def tic(timer):
     """The clock now (0 when profiling is off)."""
     return _clock(timer) if timer.on else 0.0
 
 
-@njit(cache=True, inline='always')
+@njit(inline='always')
 def lap(timer, phase, t_start):
     """Add the time since ``t_start`` to ``timer.seconds[phase]``; returns the new start (no-op when off)."""
     return _add_lap(timer, phase, t_start) if timer.on else 0.0
