@@ -10,10 +10,10 @@ from .jit import njit
 from .barrier import BARRIER
 from .belief import Belief
 from .chance import Obstacles, n_state_constraints
-from .ilqr import state_constraint_value
+from .ilqr import max_constraint, state_constraint_value
 from .model import NU, NX, dynamics, rollout
-from .solver import (STATUS_INFEASIBLE, STATUS_NUMERICAL, STATUS_RECOVERED, Result, Settings, belief_and_constraints,
-                     cilqg_algorithm, cold_start, constraints, evaluate_start, fresh_start, start_violation,
+from .solver import (STATUS_INFEASIBLE, STATUS_NUMERICAL, STATUS_RECOVERED, Result, Settings, Start,
+                     belief_and_constraints, cilqg_algorithm, cold_start, constraints, evaluate_start, fresh_start,
                      with_iterations, workspace)
 from .timing import Timer
 
@@ -71,18 +71,19 @@ def is_cold_zero_start(U0, U1, settings):
 
 
 @njit
-def cold_run(which, x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs):
+def cold_run(which, x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs,
+             start):
     """Algorithm 1 from the cold start ``Ub`` (``which``: ``ZERO`` or ``BRAKING``) on the cold schedule,
-    unrelaxed.  Made once per solve (``runs``); asked again, it gives the same plan, bit for bit,
-    with no iterations, since none were run."""
+    unrelaxed, with the buffers ``start`` (`solver.Start`: ``Ub`` evaluated into ``X``, ``Sigma``, or
+    fresh).  Made once per solve (``runs``); asked again, it gives the same plan, bit for bit, with
+    no iterations, since none were run."""
     if runs.done[which]:
         X[:], U[:], Sigma[:] = runs.X[which], runs.U[which], runs.Sigma[which]
         f = runs.result[which]
         return Result(status=int(f[0]), outer_iterations=0, inner_iterations=0, cost=f[3], barrier_cost=f[4],
                       max_constraint=f[5], barrier_t=f[6], backoffs=int(f[7]), final_backoff=f[8] != 0.0)
-    N, nc = Ub.shape[0], n_state_constraints(obstacles)
     r = cilqg_algorithm(x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings), X, U, Sigma, timer,
-                        relax, fresh_start(N, nc, u_lo, u_hi))
+                        relax, start)
     runs.X[which], runs.U[which], runs.Sigma[which] = X, U, Sigma
     f = runs.result[which]
     f[0], f[1], f[2], f[3], f[4] = r.status, r.outer_iterations, r.inner_iterations, r.cost, r.barrier_cost
@@ -115,14 +116,16 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
             Ur[k, i] = min(max(Ur[k, i], u_lo[i] + inset), u_hi[i] - inset)
     rollout(x0, Ur, settings.dt, settings.wheelbase, Xr)
     belief_and_constraints(Xr, Ur, belief, obstacles, settings, Sr, cons, work, timer)
+    G, m, gamma = cons.G, cons.m, cons.gamma
     for k in range(1, N + 1):
         x = (Xr[k, 0], Xr[k, 1], Xr[k, 2], Xr[k, 3])
         for i in range(nc):
-            c = state_constraint_value(cons.G, cons.m, cons.gamma, k, i, x)
+            c = state_constraint_value(G, m, gamma, k, i, x)
             if c >= 0.0:
                 relax[k, i] = c + RECOVERY_SLACK
-    r = cilqg_algorithm(x0, Ur, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax,
-                        fresh_start(N, nc, u_lo, u_hi))
+            gamma[k, i] -= relax[k, i]  # the start within its relaxation, as Algorithm 3 relaxes it
+    start = Start(True, max_constraint(Xr, Ur, cons), cons, work)
+    r = cilqg_algorithm(x0, Ur, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xr, Ur, Sr, timer, relax, start)
     outer, inner = result.outer_iterations + r.outer_iterations, result.inner_iterations + r.inner_iterations
     if r.status == STATUS_NUMERICAL or not r.max_constraint < 0.0:
         relax[:] = 0.0
@@ -156,12 +159,19 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     N, nc = U0.shape[0], n_state_constraints(obstacles)
     start = fresh_start(N, nc, u_lo, u_hi)
     if U1.shape[0] == N:
-        tracked = evaluate_start(x0, U1, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer)
-        if tracked.cmax < 0.0 or tracked.cmax < start_violation(x0, U0, belief, obstacles, u_lo, u_hi, settings, timer):
-            U0, start = U1, tracked
+        start = evaluate_start(x0, U1, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer)
+        if start.cmax < 0.0:
+            U0 = U1
+        else:  # the tracked start violates: keep the less violating of the two, evaluated (N25)
+            Xs, Ss = np.empty_like(X), np.empty_like(Sigma)
+            shifted = evaluate_start(x0, U0, belief, obstacles, u_lo, u_hi, settings, Xs, Ss, timer)
+            if start.cmax < shifted.cmax:
+                U0 = U1
+            else:
+                X[:], Sigma[:], start = Xs, Ss, shifted
     if is_cold_zero_start(U0, U1, settings):
         result = cold_run(ZERO, x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
-                          relax, runs)
+                          relax, runs, start)
     else:
         result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
                                  relax, start)
@@ -180,12 +190,14 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
             return result
         if attempt == 0:
             Ub[:] = 0.0                                         # a cold start
+            cold = fresh_start(N, nc, u_lo, u_hi)
         else:
             braking_sequence(x0, u_lo, u_hi, settings.dt, settings.wheelbase, Ub)
-            if start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer) >= result.max_constraint:
+            cold = evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, Xb, Sb, timer)
+            if cold.cmax >= result.max_constraint:
                 break  # braking is no better a start: keep the least-violating plan found
         retry = cold_run(attempt, x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xb, Ub, Sb, timer,
-                         relax, runs)                                  # ZERO, then BRAKING
+                         relax, runs, cold)                            # ZERO, then BRAKING
         outer = result.outer_iterations + retry.outer_iterations
         inner = result.inner_iterations + retry.inner_iterations
         if retry.max_constraint < result.max_constraint:
