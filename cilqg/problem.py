@@ -191,15 +191,21 @@ def shift_states(states, dt):
 
 def kernel_settings(problem, method, warm=False):
     """The `solver.Settings` of ``problem`` solved with ``method``; ``warm``: from a warm start."""
-    s = problem.settings
+    return _settings(problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z),
+                     float(problem.meas_floor), method, bool(warm))
+
+
+@lru_cache(maxsize=64)
+def _settings(s, dt, wheelbase, z, meas_floor, method, warm):
+    """`kernel_settings` by value: a campaign's problems share a few (it is called for every solve)."""
     tighten = method.tighten
     return _k.Settings(
-        dt=float(problem.dt), wheelbase=float(problem.wheelbase), z=float(problem.z) if tighten else 0.0,
+        dt=dt, wheelbase=wheelbase, z=z if tighten else 0.0,
         t0=float(s.t0), t0_feasible=float(s.t0_warm if warm else s.t0),
         t_strong=float(s.t0 / s.mu if warm and s.strong_phase1 else s.t0),  # notes N25
         mu=float(s.mu), t_max=float(s.t_max),
         delta=float(s.relax_delta), weight=float(s.soft_weight), tol_inner=float(s.tol_inner),
-        tol_x=float(s.tol_x), rho0=float(s.rho0), rho_max=float(s.rho_max), meas_floor=float(problem.meas_floor),
+        tol_x=float(s.tol_x), rho0=float(s.rho0), rho_max=float(s.rho_max), meas_floor=meas_floor,
         backoff=float(s.backoff) if tighten else 0.0, speed_sensitivity=1.0 if s.speed_sensitivity else 0.0,
         max_outer=int(s.max_outer), max_inner=int(s.max_inner), max_line_search=int(s.max_line_search),
         cov_mode=int(method.covariance), penalty=int(method.penalty), recover=int(method.recover))
@@ -269,7 +275,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     settings = {w: kernel_settings(problem, m, warm=w) for w in {warm, False}}
     compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
     gates = obstacle_gates(problem)
-    nc = n_state_constraints(common[4])
+    nc = n_state_constraints.py_func(common[4])  # the kernel's own count, without a call into numba
     cold = cold_runs(N)  # the cold runs its starts share (notes N29)
 
     def attempt(U_start, U_alt, from_warm):
@@ -286,11 +292,12 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     if warm and (runs[0][1].status == _k.STATUS_MAX_ITER or runs[0][5] is not None):
         runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
     _, r, X, U, Sigma, blocked, relax = min(runs, key=lambda run: run[0])
-    relaxed = np.flatnonzero(relax.max(axis=1, initial=0.0) > 0.0)
+    relaxation = float(relax.max(initial=0.0))
+    relaxed = np.flatnonzero(relax.max(axis=1) > 0.0) if relaxation > 0.0 else ()
     outer = sum(run[1].outer_iterations for run in runs)
     inner = sum(run[1].inner_iterations for run in runs)
     cost, barrier_cost, max_c, refined = r.cost, r.barrier_cost, r.max_constraint, 0
-    if problem.settings.refine and m.penalty == BARRIER and r.max_constraint < 0.0 and not relaxed.size:
+    if problem.settings.refine and m.penalty == BARRIER and r.max_constraint < 0.0 and not relaxation:
         refined, more = run_refine(x0, X, U, Sigma, *common, settings[False])   # notes N31
         inner += more
         cost = plan_tracking_cost(X, U, *common[:3])
@@ -308,7 +315,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 barrier_cost=barrier_cost, max_constraint=max_c, barrier_t=r.barrier_t,
                 backoffs=r.backoffs, final_backoff=r.final_backoff, profile=prof_dict,
                 blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs),
-                relaxation=float(relax.max(initial=0.0)), relaxed_steps=int(relaxed[-1]) if relaxed.size else 0,
+                relaxation=relaxation, relaxed_steps=int(relaxed[-1]) if relaxation else 0,
                 refine_iterations=int(refined))
 
 
