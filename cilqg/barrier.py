@@ -25,6 +25,7 @@ The kernels take the penalty's parameters as one `Penalty`.
 from typing import NamedTuple
 
 import numpy as np
+
 from .jit import njit
 
 BARRIER = 0  # relaxed log barrier, weight 1/t

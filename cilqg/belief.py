@@ -8,8 +8,8 @@ inner loop; that is why the outer loop of Algorithm 1 recomputes it (notes N3).
 from typing import NamedTuple
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .linalg import sandwich, sandwich_noise, spd_inverse, symmetrize
 from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed, speed_jacobians
 

@@ -15,8 +15,8 @@ Algorithm 3 linearizes each at the nominal state, ``G = dg/dx``, ``m = g(x_bar) 
 from typing import NamedTuple
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .geometry import polygon_distance
 from .model import NX
 

@@ -21,8 +21,8 @@ The refinement (`cilqg.refine`) runs iLQR on that model; the KKT test (`cilqg.kk
 constraints' gradients from it (`constraint_gradient`, the adjoint of the linearized recursion).
 """
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .belief import COV_CLOSED, COV_PRIOR, covariance_along, kalman_prior, kalman_update_call
 from .chance import chance_constraint, state_constraints_call
 from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed

@@ -8,6 +8,7 @@ the closest edge (inside).  Because ``phi`` is convex outside a convex polygon, 
 lies entirely outside the obstacle.
 """
 import numpy as np
+
 from .jit import njit
 
 

@@ -24,8 +24,8 @@ across it a curvature ``kappa = kappa_r - e_lat / l^2 - 2 e_theta / l`` over the
 strictly inside the tightened control bounds.
 """
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .belief import COV_NONE, covariance_along
 from .geometry import polygon_distance
 from .model import NX, curvature, dynamics, rollout

@@ -16,8 +16,8 @@ fused rollout-and-cost of the line search gives exactly the cost `evaluate` give
 from typing import NamedTuple
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .barrier import BARRIER, constraint_cost
 from .model import NU, NX, advance, jacobians_at
 

@@ -5,8 +5,8 @@ a status."""
 from typing import NamedTuple
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .barrier import BARRIER
 from .belief import Belief
 from .chance import Obstacles, n_state_constraints

@@ -5,8 +5,8 @@ and ``np.linalg`` several times over on these tiny blocks: no temporaries, no BL
 unrolls them.
 """
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .model import NW, NX
 
 

@@ -31,6 +31,7 @@ keep the per-step loops (here and in `belief`, `chance`, `ilqr`) fast on these t
   reference count update at every read.
 """
 import numpy as np
+
 from .jit import njit
 
 NX = 4  # px, py, v, theta

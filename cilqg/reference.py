@@ -2,6 +2,7 @@
 from dataclasses import dataclass
 
 import numpy as np
+
 from .jit import njit
 
 

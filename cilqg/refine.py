@@ -18,8 +18,8 @@ for its own belief by the check above.  The refined plan is a local optimum of t
 oracle solves (`cilqg.oracle`), up to the barrier's own gap at ``t_max``.
 """
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .barrier import BARRIER, Penalty, constraint_cost
 from .belief import Belief, variance_propagation
 from .chance import Obstacles, n_state_constraints

@@ -9,8 +9,8 @@ infeasible start.
 from typing import NamedTuple
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .barrier import BARRIER, Penalty
 from .belief import variance_propagation
 from .chance import chance_constraint, n_state_constraints
