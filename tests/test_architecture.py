@@ -115,3 +115,24 @@ def test_the_planner_and_the_scenarios_do_not_know_the_framework():
 def test_module_size(module):
     lines = MODULES[module].read_text(encoding="utf-8").count("\n")
     assert lines <= MAX_LINES, f"{module}: {lines} lines; split it by job"
+
+
+def test_every_kernel_compiles_through_the_projects_decorator():
+    """Every numba kernel of the planner is compiled by `cilqg.jit.njit` (cached, numpy's error
+    model), not by a ``numba.njit`` of its own: a division's zero test or a missing cache would
+    come back unnoticed in one module."""
+    import importlib
+
+    from numba.core.caching import FunctionCache
+    from numba.core.registry import CPUDispatcher
+
+    kernels = {}
+    for name in MODULES:
+        if name.startswith("cilqg.") and name != "cilqg.jit":
+            module = importlib.import_module(name)
+            kernels.update({f"{name}.{k}": v for k, v in vars(module).items()
+                            if isinstance(v, CPUDispatcher) and v.__module__ == name})
+    assert len(kernels) > 50
+    wrong = sorted(k for k, v in kernels.items()
+                   if v.targetoptions.get("error_model") != "numpy" or not isinstance(v._cache, FunctionCache))
+    assert not wrong, f"compiled without cilqg.jit.njit: {wrong}"
