@@ -131,6 +131,7 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
         relax[:] = 0.0
         return with_iterations(result, outer, inner)
     X[:], U[:], Sigma[:] = Xr, Ur, Sr
+    work.relax[:] = 0.0  # the run left its relaxation in the start's workspace
     unrelaxed = belief_and_constraints(X, U, belief, obstacles, settings, Sr, cons, work, timer)
     return Result(status=STATUS_RECOVERED, outer_iterations=outer, inner_iterations=inner, cost=r.cost,
                   barrier_cost=r.barrier_cost, max_constraint=unrelaxed, barrier_t=r.barrier_t, backoffs=r.backoffs,
