@@ -1,12 +1,14 @@
 """How every kernel of the planner is compiled: ``numba.njit`` with an on-disk cache and numpy's
 error model.
 
-Python's error model (numba's default for ``njit``) tests every floating-point division for a zero
-divisor, to raise ``ZeroDivisionError``; numpy's gives ``inf`` or ``nan`` instead, as a numpy array
-operation does.  The kernels already treat a non-finite cost as a numerical failure (Algorithm 1's
-``STATUS_NUMERICAL``), and a division the test would have stopped gives no result at all.  Without
-the test each division is a single instruction and loops that divide can be vectorized; the
-arithmetic is the same, so every plan is bit for bit the one Python's error model gives.
+Python's error model (numba's default for ``njit``) tests the divisor of every floating-point
+division and raises ``ZeroDivisionError`` on zero; numpy's returns ``inf`` or ``nan``, as numpy's
+array operations do.  Where no divisor is zero the arithmetic is the same, so every plan is bit for
+bit the one Python's error model gives.  A zero divisor, which raised out of the solve, now gives a
+non-finite value, which the solver's checks meet: a non-finite trial fails the line search, a
+non-finite cost is Algorithm 1's ``STATUS_NUMERICAL``, and the closed loop replaces a plan whose
+controls are not finite (`montecarlo.loop.episode`).  Without the test a division is one
+instruction and no branch: the same campaign episodes ran 12-19 % faster (README, "Speed").
 """
 from functools import partial
 
