@@ -100,6 +100,7 @@ class Problem:
     settings: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self):
+        _check(self)
         N = self.horizon
         if self.mov_mean is None:
             self.mov_mean = np.zeros((0, N + 1, 2))
@@ -130,6 +131,26 @@ class Problem:
     def constraint_names(self):
         """Names of the state constraints in the kernels' order (`chance.state_constraints`)."""
         return state_constraint_names(len(self.polygons), len(self.mov_margin))
+
+
+def _check(problem):
+    """Refuse, with one message naming the field, a problem no solve could mean: a chance level
+    outside (0.5, 1), a step or wheelbase that is not positive, or arrays of the wrong shape.  (The
+    scenario loader's limits are narrower; this guards the library's own entry.)"""
+    if not 0.5 < problem.p < 1.0:
+        raise ValueError(f"Problem.p = {problem.p!r}: the chance level must be in (0.5, 1)")
+    for name in ("dt", "wheelbase"):
+        value = getattr(problem, name)
+        if not 0.0 < value < np.inf:
+            raise ValueError(f"Problem.{name} = {value!r}: must be positive and finite")
+    ref = np.shape(problem.ref)
+    if len(ref) != 2 or ref[0] < 2 or ref[1] != NX:
+        raise ValueError(f"Problem.ref has shape {ref}; expected (N+1, {NX}) with a horizon N >= 1")
+    shapes = {"x0": (NX,), "cov0": (NX, NX), "Q": (ref[0], NX, NX), "R": (NU, NU), "sigma_w": (NU, NU),
+              "sigma_v": (NX, NX), "accel_bounds": (2,), "curvature_bounds": (2,)}
+    for name, shape in shapes.items():
+        if np.shape(getattr(problem, name)) != shape:
+            raise ValueError(f"Problem.{name} has shape {np.shape(getattr(problem, name))}; expected {shape}")
 
 
 # Names of the control constraints in the kernels' order (`ilqr.control_bound_values`) and of the
