@@ -158,8 +158,9 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     """
     relax[:] = 0.0
     N, nc = U0.shape[0], n_state_constraints(obstacles)
-    start = fresh_start(N, nc, u_lo, u_hi)
-    if U1.shape[0] == N:
+    if U1.shape[0] != N:
+        start = fresh_start(N, nc, u_lo, u_hi)
+    else:
         start = evaluate_start(x0, U1, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer)
         if start.cmax < 0.0:
             U0 = U1

@@ -314,7 +314,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
     _, r, X, U, Sigma, blocked, relax = min(runs, key=lambda run: run[0])
     relaxation = float(relax.max(initial=0.0))
-    relaxed = np.flatnonzero(relax.max(axis=1) > 0.0) if relaxation > 0.0 else ()
+    relaxed_steps = int(np.flatnonzero(relax.max(axis=1) > 0.0)[-1]) if relaxation > 0.0 else 0
     outer = sum(run[1].outer_iterations for run in runs)
     inner = sum(run[1].inner_iterations for run in runs)
     cost, barrier_cost, max_c, refined = r.cost, r.barrier_cost, r.max_constraint, 0
@@ -336,7 +336,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 barrier_cost=barrier_cost, max_constraint=max_c, barrier_t=r.barrier_t,
                 backoffs=r.backoffs, final_backoff=r.final_backoff, profile=prof_dict,
                 blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs),
-                relaxation=relaxation, relaxed_steps=int(relaxed[-1]) if relaxation else 0,
+                relaxation=relaxation, relaxed_steps=relaxed_steps,
                 refine_iterations=int(refined))
 
 

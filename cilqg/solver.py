@@ -357,15 +357,6 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
 
 
 @njit
-def start_violation(x0, Ub, belief, obstacles, u_lo, u_hi, settings, timer):
-    """Largest tightened constraint value of the plan of the control sequence ``Ub`` (its rollout,
-    Algorithms 2 and 3 along it; not profiled): how infeasible a start it is."""
-    N = Ub.shape[0]
-    return evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, np.empty((N + 1, NX)),
-                          np.empty((N + 1, NX, NX)), timer).cmax
-
-
-@njit
 def with_iterations(r, outer, inner):
     """The `Result` ``r`` with the iteration counts ``outer``, ``inner``."""
     return Result(status=r.status, outer_iterations=outer, inner_iterations=inner, cost=r.cost,

@@ -91,12 +91,11 @@ def test_an_infeasible_warm_start_recovers_and_ends_at_t_max():
     problem = load("two-static").problem()
     N = problem.horizon
     from cilqg.problem import control_bounds, get_method, kernel_belief, kernel_settings
-    from cilqg import solver as K
     m = get_method("cilqg")
     u_lo, u_hi = control_bounds(problem, m)
     zeros = np.zeros((N, 2))
-    assert K.start_violation(problem.x0, zeros, kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi,
-                             kernel_settings(problem, m, warm=True), timer(False)) > 0.0
+    assert _start_violation(problem, zeros, (kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi),
+                            kernel_settings(problem, m, warm=True)) > 0.0
     plan = solve(problem, "cilqg", warm_start=zeros)
     assert plan.status == "converged" and plan.max_constraint < 0.0
     assert plan.barrier_t == problem.settings.t_max
@@ -130,7 +129,7 @@ def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger
         warm = kernel_settings(strong, m, warm=True)
         assert default.t_strong == default.t0 and warm == default._replace(t_strong=default.t0 / default.mu)
         assert kernel_settings(problem, m).t_strong == warm.t0   # a cold start keeps t0
-        if K.start_violation(problem.x0, U1, *args, warm, timer(False)) <= 0.0:
+        if _start_violation(problem, U1, args, warm) <= 0.0:
             continue
         starts += 1
         for name, s in (("t0/mu", warm), ("t0", warm._replace(t_strong=warm.t0))):
@@ -318,6 +317,15 @@ def test_closed_loop_cilqg_with_strong_phase1_does_not_stop_in_the_gap():
     last = result.steps[-1].true_state
     assert result.status == "ok"
     assert last[0] >= 40.0 and last[2] > 3.0   # past the stop distance, at speed
+
+
+def _start_violation(problem, U, args, settings):
+    """The largest tightened constraint value of the plan of ``U`` from ``problem``'s belief
+    (``args``: belief, obstacles, control bounds): how infeasible a start it is."""
+    from cilqg import solver as K
+    N = problem.horizon
+    return K.evaluate_start(problem.x0, U, *args, settings, np.empty((N + 1, 4)), np.empty((N + 1, 4, 4)),
+                            timer(False)).cmax
 
 
 def _closed_loop_problems(name, method, index, steps):
