@@ -10,7 +10,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .jit import njit
-from .linalg import sandwich, sandwich_noise, spd_inverse, symmetrize
+from .linalg import (is_diagonal, motion_entries, motion_sandwich, sandwich, sandwich_diagonal, sandwich_noise,
+                     spd_inverse, symmetrize, times_motion_transpose)
 from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed, speed_jacobians
 
 COV_NONE = 0    # CILQR: deterministic, Sigma = 0
@@ -32,9 +33,10 @@ class Belief(NamedTuple):
 
 
 @njit(inline='always')
-def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
-    """`eq:KF_prior`: ``Sigma^p = A Sigma^m A^T + W Sigma_w W^T``."""
-    sandwich(A, Sigma_m, out, tmp4)
+def kalman_prior(Sigma_m, a, W, sigma_w, out, tmp4, tmp42, wsw):
+    """`eq:KF_prior`: ``Sigma^p = A Sigma^m A^T + W Sigma_w W^T`` (``A``, ``W`` of `model.jacobians_at`;
+    ``a``: ``A``'s `linalg.motion_entries`)."""
+    motion_sandwich(a, Sigma_m, out, tmp4)
     sandwich_noise(W, sigma_w, wsw, tmp42)
     for i in range(NX):
         for j in range(NX):
@@ -42,11 +44,12 @@ def kalman_prior(Sigma_m, A, W, sigma_w, out, tmp4, tmp42, wsw):
 
 
 @njit(inline='always')
-def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
+def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk, diagonal):
     """`eq:KF_measurement` (notes N1) for ``H = I``, the measurement model of `model.measurement_jacobians`.
 
     ``S = Sigma^p + R``, ``K = Sigma^p S^-1``, ``Sigma^m = (I - K) Sigma^p (I - K)^T + K R K^T``;
-    ``K`` and ``IKH = I - K`` receive the gain; returns False if ``S`` is singular.
+    ``K`` and ``IKH = I - K`` receive the gain; returns False if ``S`` is singular.  ``diagonal``:
+    ``R``'s off-diagonal entries are zero (a diagonal ``Sigma_v``, `linalg.sandwich_diagonal`).
     """
     for i in range(NX):
         for j in range(NX):
@@ -63,7 +66,7 @@ def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
         for j in range(NX):
             IKH[i, j] = (1.0 if i == j else 0.0) - K[i, j]
     sandwich(IKH, Sigma_p, out, tmp)
-    sandwich(K, R, krk, tmp)
+    sandwich_diagonal(K, R, krk, tmp, diagonal)
     for i in range(NX):
         for j in range(NX):
             out[i, j] += krk[i, j]
@@ -72,17 +75,18 @@ def kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
 
 
 @njit
-def kalman_update_call(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk):
+def kalman_update_call(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk, diagonal):
     """`kalman_update_identity` called rather than inlined (one compiled copy where it is used twice)."""
-    return kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk)
+    return kalman_update_identity(Sigma_p, R, out, K, IKH, S, Sinv, tmp, krk, diagonal)
 
 
 @njit(inline='always')
-def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2):
+def tangent_update(IKH, K, dSp, sigma_v, two_v, out, t1, t2, diagonal):
     """``out = (I - K H) dSigma^p (I - K H)^T + K dR K^T`` with ``dR = 2 v Sigma_v`` (tangent of
-    eq:KF_measurement; the Joseph form is stationary in ``K`` at the optimal gain)."""
+    eq:KF_measurement; the Joseph form is stationary in ``K`` at the optimal gain); ``diagonal``:
+    ``Sigma_v`` is."""
     sandwich(IKH, dSp, out, t1)
-    sandwich(K, sigma_v, t2, t1)
+    sandwich_diagonal(K, sigma_v, t2, t1, diagonal)
     for i in range(NX):
         for j in range(NX):
             out[i, j] += two_v * t2[i, j]
@@ -137,12 +141,13 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
         return ok
     # scratch allocated once per call; the step loop below makes no views of the trajectories
     A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
-    A, W = A1[0], W1[0]
+    W = W1[0]
     blk = np.empty((14, NX, NX))
     dA, R, Sm, dSm, Sp, dSp, K, IKH = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
     S, Sinv, t1, t2, t4, krk = blk[8], blk[9], blk[10], blk[11], blk[12], blk[13]
     nblk = np.empty((2, NX, NW))
     dW, t3 = nblk[0], nblk[1]
+    diagonal = is_diagonal(sigma_v)
     for i in range(NX):
         for j in range(NX):
             Sm[i, j] = Sigma0[i, j]
@@ -152,15 +157,16 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
         v, th, a, delta = X[k, 2], X[k, 3], U[k, 0], U[k, 1]
         jacobians_at(v, th, a, delta, dt, wheelbase, A1, B1, W1, 0)
         speed_jacobians(v, th, a, delta, dt, wheelbase, dA, dW)
-        kalman_prior(Sm, A, W, sigma_w, Sp, t1, t3, t2)
-        tangent_prior(Sm, dSm, A, dA, W, dW, sigma_w, dSp, t1, t3)
+        a_k = motion_entries(A1, 0)
+        kalman_prior(Sm, a_k, W, sigma_w, Sp, t1, t3, t2)
+        tangent_prior(Sm, dSm, a_k, dA, W, dW, sigma_w, dSp, t1, t3)
         updated = False
         if mode != COV_OPEN:
             measurement_covariance_at_speed(X[k + 1, 2], sigma_v, meas_floor, R)
-            updated = kalman_update_identity(Sp, R, Sm, K, IKH, S, Sinv, t4, krk)
+            updated = kalman_update_identity(Sp, R, Sm, K, IKH, S, Sinv, t4, krk, diagonal)
             ok = ok and updated
         if updated:
-            tangent_update(IKH, K, dSp, sigma_v, 2.0 * X[k + 1, 2], dSm, t1, t2)
+            tangent_update(IKH, K, dSp, sigma_v, 2.0 * X[k + 1, 2], dSm, t1, t2, diagonal)
         else:
             _copy(Sm, Sp)
             _copy(dSm, dSp)
@@ -185,21 +191,24 @@ def covariance_along(problem, states, controls, mode):
 
 
 @njit(inline='always')
-def tangent_prior(S, dS, A, dA, W, dW, sigma_w, out, t1, t3):
-    """``out = A dS A^T + dA S A^T + A S dA^T + dW Sigma_w W^T + W Sigma_w dW^T`` (tangent of eq:KF_prior)."""
-    sandwich(A, dS, out, t1)
-    for i in range(NX):          # t1 = S A^T
-        for j in range(NX):
-            s = 0.0
-            for k in range(NX):
-                s += S[i, k] * A[j, k]
-            t1[i, j] = s
-    for i in range(NX):          # + dA (S A^T) and its transpose
-        for j in range(NX):
-            s = 0.0
-            for k in range(NX):
-                s += dA[i, k] * t1[k, j] + dA[j, k] * t1[k, i]
+def tangent_prior(S, dS, a, dA, W, dW, sigma_w, out, t1, t3):
+    """``out = A dS A^T + dA S A^T + A S dA^T + dW Sigma_w W^T + W Sigma_w dW^T`` (tangent of eq:KF_prior).
+
+    ``A`` (its entries ``a``), ``dA`` of `model.jacobians_at` and `model.speed_jacobians`: ``dA`` is zero but for rows 0
+    and 1 of columns 2 and 3, so ``dA (S A^T)`` and its transpose have their terms there alone
+    (in the order of the dense sum ``sum_k dA[i, k] t1[k, j] + dA[j, k] t1[k, i]``, bit for bit).
+    """
+    motion_sandwich(a, dS, out, t1)
+    times_motion_transpose(S, a, t1)  # t1 = S A^T
+    for i in range(2):                # + dA (S A^T) and its transpose
+        di2, di3 = dA[i, 2], dA[i, 3]
+        for j in range(2):
+            dj2, dj3 = dA[j, 2], dA[j, 3]
+            out[i, j] += 0.0 + (di2 * t1[2, j] + dj2 * t1[2, i]) + (di3 * t1[3, j] + dj3 * t1[3, i])
+        for j in range(2, NX):
+            s = 0.0 + di2 * t1[2, j] + di3 * t1[3, j]
             out[i, j] += s
+            out[j, i] += s
     for i in range(NX):          # t3 = W Sigma_w
         for j in range(NW):
             s = 0.0

@@ -90,10 +90,14 @@ def tightening(G, Sigma, extra_cov, z):
 
 @njit(inline='always')
 def _row_forms(G, i, Sigma, dSigma, E):
-    """``G_i (Sigma + Sigma_obs) G_i^T`` (summed as in `tightening`) and ``G_i dSigma G_i^T`` for row ``i``."""
+    """``G_i (Sigma + Sigma_obs) G_i^T`` (summed as in `tightening`) and ``G_i dSigma G_i^T`` for row ``i``.
+
+    A chance constraint of `state_constraints` depends on the position alone (``G_i = [gx, gy, 0, 0]``):
+    the terms with a zero factor are left out, the others summed in `tightening`'s order, bit for bit."""
     s, ds = 0.0, 0.0
-    for a in range(NX):
-        for b in range(NX):
+    n = 2 if G[i, 2] == 0.0 and G[i, 3] == 0.0 else NX
+    for a in range(n):
+        for b in range(n):
             s += G[i, a] * Sigma[a, b] * G[i, b]
             ds += G[i, a] * dSigma[a, b] * G[i, b]
     for a in range(2):

@@ -25,6 +25,7 @@ import numpy as np
 from .jit import njit
 from .belief import COV_CLOSED, COV_PRIOR, covariance_along, kalman_prior, kalman_update_call
 from .chance import chance_constraint, state_constraints_call
+from .linalg import is_diagonal, motion_entries
 from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed
 
 NS = 10                                   # packed covariance: the upper triangle of a 4x4
@@ -57,16 +58,16 @@ def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, f
     Sm, R, IKH, Sd, Sinv, t4, krk, Sp = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
     K1[:] = 0.0
     K2[:] = 0.0
-    ok = True
+    ok, diagonal = True, is_diagonal(sigma_v)
     Sm[:] = S
     if mode == COV_PRIOR and not first:
         measurement_covariance_at_speed(v, sigma_v, floor, R)
-        ok = kalman_update_call(S, R, Sm, K1, IKH, Sd, Sinv, t4, krk)
-    kalman_prior(Sm, A, W1[0], sigma_w, Sp, t4, t3, krk)
+        ok = kalman_update_call(S, R, Sm, K1, IKH, Sd, Sinv, t4, krk, diagonal)
+    kalman_prior(Sm, motion_entries(A1, 0), W1[0], sigma_w, Sp, t4, t3, krk)
     out[:] = Sp
     if mode == COV_CLOSED:
         measurement_covariance_at_speed(v + a * dt, sigma_v, floor, R)
-        ok = kalman_update_call(Sp, R, out, K2, IKH, Sd, Sinv, t4, krk) and ok
+        ok = kalman_update_call(Sp, R, out, K2, IKH, Sd, Sinv, t4, krk, diagonal) and ok
     return ok
 
 

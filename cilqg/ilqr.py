@@ -19,6 +19,7 @@ import numpy as np
 
 from .jit import njit
 from .barrier import BARRIER, constraint_cost
+from .linalg import add_motion_transpose_times, add_motion_transpose_times_vector, motion_entries, times_motion
 from .model import NU, NX, advance, jacobians_at
 
 
@@ -263,27 +264,16 @@ def backward_pass(X, U, A, B, ref, Qk, Rm, cons, penalty, rho, kff, Kfb):
     for k in range(N - 1, -1, -1):
         state_cost_derivatives(X[k], k, ref, Qk, G, m, gamma, penalty, lx, lxx)
         control_cost_derivatives(U, k, Rm, u_lo, u_hi, penalty, Qu, Quu)   # l_u, l_uu
+        a_k = motion_entries(A, k)  # A_k is a motion Jacobian: its products are structured (linalg)
+        times_motion(Vxx, a_k, VA)
         for a in range(NX):
-            for b in range(NX):
-                s = 0.0
-                for c in range(NX):
-                    s += Vxx[a, c] * A[k, c, b]
-                VA[a, b] = s
             for b in range(NU):
                 s = 0.0
                 for c in range(NX):
                     s += Vxx[a, c] * B[k, c, b]
                 VB[a, b] = s
-        for a in range(NX):
-            s = lx[a]
-            for c in range(NX):
-                s += A[k, c, a] * Vx[c]
-            Qx[a] = s
-            for b in range(NX):
-                s = lxx[a, b]
-                for c in range(NX):
-                    s += A[k, c, a] * VA[c, b]
-                Qxx[a, b] = s
+        add_motion_transpose_times_vector(lx, a_k, Vx, Qx)
+        add_motion_transpose_times(lxx, a_k, VA, Qxx)
         for a in range(NU):
             s = Qu[a]
             for c in range(NX):

@@ -3,12 +3,18 @@
 * ``model.speed_jacobians`` (analytic ``dA/dv``, ``dW/dv``) and ``model.arc_factors_second``
   against central finite differences, including curvature ~ 0 and speed ~ 0;
 * ``ilqr.forward_cost`` (rollout fused with the cost) against ``forward_pass`` + ``evaluate``;
-* ``geometry.polygon_distance`` (distances pruned on their squares) against the unpruned search.
+* ``geometry.polygon_distance`` (distances pruned on their squares) against the unpruned search;
+* the structured products of ``linalg`` (motion Jacobians, diagonal covariances) and the structured
+  sums of Algorithm 2's tangent and Algorithm 3's quadratic forms, bit for bit against the dense
+  loops they replace, and the zero pattern of the Jacobians they rely on.
 """
+from functools import partial
+
+import numba
 import numpy as np
 import pytest
 
-from cilqg import ilqr, model
+from cilqg import belief, chance, ilqr, linalg, model
 from cilqg.barrier import BARRIER, SOFT, Penalty
 from cilqg.geometry import oriented_box, polygon_distance
 
@@ -135,3 +141,173 @@ def test_polygon_distance_equals_unpruned_search():
         for px, py in pts:
             got = polygon_distance(px, py, np.ascontiguousarray(poly), 4)
             assert got == _unpruned_distance(px, py, poly)
+
+
+# ------------------------------------------------------------------ structured products, bit for bit
+
+# The kernels under test are inlined into these wrappers: uncached, so that no cache of the wrappers
+# (keyed to this file alone) can stand in for a changed kernel.
+njit = partial(numba.njit, error_model="numpy")
+
+def _dense(A, M, transpose_a=False, transpose_m=False, start=None):
+    """``start + op(A) op(M)`` summed as the dense kernels sum: from 0.0 (or ``start``), k ascending."""
+    A = A.T if transpose_a else A
+    M = M.T if transpose_m else M
+    out = np.empty((A.shape[0], M.shape[1]))
+    for i in range(A.shape[0]):
+        for j in range(M.shape[1]):
+            s = 0.0 if start is None else float(start[i, j])
+            for k in range(A.shape[1]):
+                s += float(A[i, k]) * float(M[k, j])
+            out[i, j] = s
+    return out
+
+
+def _matrices(rng, n):
+    """Random 4x4 matrices, some with exact zeros and negative zeros among their entries."""
+    for r in range(n):
+        M = rng.normal(0.0, 2.0, (4, 4))
+        if r % 3 == 1:
+            M[rng.random((4, 4)) < 0.4] = 0.0
+        if r % 3 == 2:
+            M[rng.random((4, 4)) < 0.3] = -0.0
+        yield M
+
+
+@njit
+def _motion_products(A, M, C, c, m):
+    a = linalg.motion_entries(A.reshape(1, 4, 4), 0)
+    out = np.empty((6, 4, 4))
+    linalg.motion_times(a, M, out[0])
+    linalg.times_motion_transpose(M, a, out[1])
+    linalg.times_motion(M, a, out[2])
+    linalg.add_motion_transpose_times(C, a, M, out[3])
+    linalg.motion_sandwich(a, M, out[4], out[5])
+    vec = np.empty(4)
+    linalg.add_motion_transpose_times_vector(c, a, m, vec)
+    return out, vec
+
+
+@njit
+def _dense_sandwich(A, S):
+    out, tmp = np.empty((4, 4)), np.empty((4, 4))
+    linalg.sandwich(A, S, out, tmp)
+    return out
+
+
+@njit
+def _diagonal_sandwich(A, S, diagonal):
+    out, tmp = np.empty((4, 4)), np.empty((4, 4))
+    linalg.sandwich_diagonal(A, S, out, tmp, diagonal)
+    return out, linalg.is_diagonal(S)
+
+
+def test_motion_jacobians_have_the_pattern_the_structured_products_take():
+    rng = np.random.default_rng(21)
+    free = set(linalg.MOTION_ENTRIES)
+    for v, theta, a, delta in _states(rng, 200):
+        A, W = _jac(v, theta, a, delta)
+        dA, dW = np.empty((4, 4)), np.empty((4, 2))
+        model.speed_jacobians(v, theta, a, delta, DT, L, dA, dW)
+        for i in range(4):
+            for j in range(4):
+                if (i, j) not in free:
+                    assert A[i, j] == (1.0 if i == j else 0.0)
+                if (i, j) not in linalg.MOTION_ENTRIES[:4]:
+                    assert dA[i, j] == 0.0
+
+
+def test_motion_products_equal_the_dense_products_bit_for_bit():
+    rng = np.random.default_rng(22)
+    states = list(_states(rng, 60))
+    for n, M in enumerate(_matrices(rng, 60)):
+        A, _ = _jac(*states[n])
+        C, c, m = rng.normal(size=(4, 4)), rng.normal(size=4), M[:, 1].copy()
+        out, vec = _motion_products(A, M, C, c, m)
+        np.testing.assert_array_equal(out[0], _dense(A, M))
+        np.testing.assert_array_equal(out[1], _dense(M, A, transpose_m=True))
+        np.testing.assert_array_equal(out[2], _dense(M, A))
+        np.testing.assert_array_equal(out[3], _dense(A, M, transpose_a=True, start=C))
+        np.testing.assert_array_equal(out[4], _dense_sandwich(A, M))
+        np.testing.assert_array_equal(vec, _dense(A, m[:, None], transpose_a=True, start=c[:, None])[:, 0])
+        assert not np.signbit(out[4][out[4] == 0.0]).any()  # a zero comes out +0.0, as from the dense sums
+
+
+def test_diagonal_sandwich_equals_the_dense_one_and_is_only_taken_for_a_diagonal():
+    rng = np.random.default_rng(23)
+    for M in _matrices(rng, 30):
+        R = np.diag(rng.uniform(0.0, 3.0, 4))
+        got, diagonal = _diagonal_sandwich(M, R, True)
+        assert diagonal
+        np.testing.assert_array_equal(got, _dense_sandwich(M, R))
+        R[1, 2] = 1e-3
+        assert not _diagonal_sandwich(M, R, False)[1]
+        np.testing.assert_array_equal(_diagonal_sandwich(M, R, False)[0], _dense_sandwich(M, R))
+
+
+def _dense_tangent_prior(S, dS, A, dA, W, dW, sigma_w):
+    """`belief.tangent_prior` as the dense loops computed it."""
+    out = _dense(_dense(A, dS), A, transpose_m=True)
+    t1 = _dense(S, A, transpose_m=True)
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for k in range(4):
+                s += dA[i, k] * t1[k, j] + dA[j, k] * t1[k, i]
+            out[i, j] += s
+    t3 = _dense(W, sigma_w)
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for k in range(2):
+                s += t3[i, k] * dW[j, k] + t3[j, k] * dW[i, k]
+            out[i, j] += s
+    return out
+
+
+@njit
+def _tangent_prior(S, dS, A, dA, W, dW, sigma_w):
+    out, t1, t3 = np.empty((4, 4)), np.empty((4, 4)), np.empty((4, 2))
+    belief.tangent_prior(S, dS, linalg.motion_entries(A.reshape(1, 4, 4), 0), dA, W, dW, sigma_w, out, t1, t3)
+    return out
+
+
+def test_tangent_prior_equals_the_dense_sums_bit_for_bit():
+    rng = np.random.default_rng(24)
+    states = list(_states(rng, 40))
+    sigma_w = np.array([[0.09, 0.001], [0.001, 4e-4]])
+    for n, S in enumerate(_matrices(rng, 40)):
+        v, theta, a, delta = states[n]
+        A, W = _jac(v, theta, a, delta)
+        dA, dW = np.empty((4, 4)), np.empty((4, 2))
+        model.speed_jacobians(v, theta, a, delta, DT, L, dA, dW)
+        dS = rng.normal(size=(4, 4))
+        np.testing.assert_array_equal(_tangent_prior(S, dS, A, dA, W, dW, sigma_w),
+                                      _dense_tangent_prior(S, dS, A, dA, W, dW, sigma_w))
+
+
+@njit
+def _row_forms(G, Sigma, dSigma, E):
+    out = np.empty((G.shape[0], 2))
+    for i in range(G.shape[0]):
+        out[i, 0], out[i, 1] = chance._row_forms(G, i, Sigma, dSigma, E)
+    return out
+
+
+def test_row_forms_of_position_constraints_equal_the_dense_sums():
+    rng = np.random.default_rng(25)
+    for Sigma in _matrices(rng, 30):
+        G = rng.normal(size=(3, 4))
+        G[:2, 2:] = 0.0           # two position constraints, and a row of the general form
+        dSigma, E = rng.normal(size=(4, 4)), rng.normal(size=(3, 2, 2))
+        got = _row_forms(G, Sigma, dSigma, E)
+        for i in range(3):
+            s, ds = 0.0, 0.0
+            for a in range(4):
+                for b in range(4):
+                    s += G[i, a] * Sigma[a, b] * G[i, b]
+                    ds += G[i, a] * dSigma[a, b] * G[i, b]
+            for a in range(2):
+                for b in range(2):
+                    s += G[i, a] * E[i, a, b] * G[i, b]
+            assert (got[i, 0], got[i, 1]) == (s, ds)
