@@ -16,6 +16,17 @@ from .model import NW, NX
 
 
 @njit(inline='always')
+def times_transpose(M, A, out):
+    """``out = M A^T`` for ``M (4, 4)``, ``A (4, 4)``."""
+    for i in range(NX):
+        for j in range(NX):
+            s = 0.0
+            for k in range(NX):
+                s += M[i, k] * A[j, k]
+            out[i, j] = s
+
+
+@njit(inline='always')
 def sandwich(A, S, out, tmp):
     """``out = A S A^T`` for ``A (4, 4)``, ``S (4, 4)`` (``tmp`` is a 4x4 scratch)."""
     for i in range(NX):
@@ -24,12 +35,7 @@ def sandwich(A, S, out, tmp):
             for k in range(NX):
                 s += A[i, k] * S[k, j]
             tmp[i, j] = s
-    for i in range(NX):
-        for j in range(NX):
-            s = 0.0
-            for k in range(NX):
-                s += tmp[i, k] * A[j, k]
-            out[i, j] = s
+    times_transpose(tmp, A, out)
 
 
 @njit(inline='always')
@@ -149,12 +155,7 @@ def sandwich_diagonal(A, S, out, tmp, diagonal):
     for i in range(NX):
         for j in range(NX):
             tmp[i, j] = 0.0 + A[i, j] * S[j, j]
-    for i in range(NX):
-        for j in range(NX):
-            s = 0.0
-            for k in range(NX):
-                s += tmp[i, k] * A[j, k]
-            out[i, j] = s
+    times_transpose(tmp, A, out)
 
 
 @njit(inline='always')

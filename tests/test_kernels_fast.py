@@ -245,23 +245,23 @@ def test_diagonal_sandwich_equals_the_dense_one_and_is_only_taken_for_a_diagonal
         np.testing.assert_array_equal(_diagonal_sandwich(M, R, False)[0], _dense_sandwich(M, R))
 
 
+def _dense_symmetric_sum(P, Q):
+    """``P Q^T + Q P^T`` summed as `belief.tangent_prior`'s dense loops: ``sum_k P[i, k] Q[j, k] + P[j, k] Q[i, k]``."""
+    out = np.empty((4, 4))
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for k in range(P.shape[1]):
+                s += P[i, k] * Q[j, k] + P[j, k] * Q[i, k]
+            out[i, j] = s
+    return out
+
+
 def _dense_tangent_prior(S, dS, A, dA, W, dW, sigma_w):
     """`belief.tangent_prior` as the dense loops computed it."""
     out = _dense(_dense(A, dS), A, transpose_m=True)
-    t1 = _dense(S, A, transpose_m=True)
-    for i in range(4):
-        for j in range(4):
-            s = 0.0
-            for k in range(4):
-                s += dA[i, k] * t1[k, j] + dA[j, k] * t1[k, i]
-            out[i, j] += s
-    t3 = _dense(W, sigma_w)
-    for i in range(4):
-        for j in range(4):
-            s = 0.0
-            for k in range(2):
-                s += t3[i, k] * dW[j, k] + t3[j, k] * dW[i, k]
-            out[i, j] += s
+    out += _dense_symmetric_sum(dA, _dense(S, A, transpose_m=True).T)
+    out += _dense_symmetric_sum(_dense(W, sigma_w), dW)
     return out
 
 
