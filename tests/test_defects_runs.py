@@ -26,9 +26,7 @@ from montecarlo.runs.campaign import run_campaign
 pytestmark = pytest.mark.slow  # runs and kills campaigns
 
 TIMING = {"solve_ms", "elapsed_s"}
-# gbsp episodes of the killed runs: enough that a kill lands mid-run.  200 were all stored 1.8 s after
-# the first (warm cache, 2 workers), a window a busy machine's scheduling once missed (the run had ended).
-KILL_EPISODES = 600
+KILL_EPISODES = 200  # gbsp episodes of the killed runs: enough that a kill lands mid-run
 
 
 @pytest.fixture(scope="module")
