@@ -202,6 +202,13 @@ def test_a_worker_exits_when_its_parent_is_killed():
     assert not alive, "the orphaned worker lived on"
 
 
+def _sigint_default():
+    """Start the run with SIGINT's default action, as from an interactive shell: a shell's
+    background job (a test suite started with ``&``) ignores SIGINT, a child inherits that, and
+    Python then leaves Ctrl-C ignored."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
 def test_killed_parent_leaves_no_process_and_resume_completes(scenario_file, kill_reference, tmp_path, sig):
@@ -211,7 +218,7 @@ def test_killed_parent_leaves_no_process_and_resume_completes(scenario_file, kil
            "--episodes", str(KILL_EPISODES), "--jobs", "2", "--out", str(out)]
     with open(err_file, "w") as err, open(tmp_path / "stdout.txt", "w") as stdout:
         proc = subprocess.Popen(cmd, stdout=stdout, stderr=err, stdin=subprocess.DEVNULL, start_new_session=True,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=_sigint_default)
     pgid = proc.pid
     try:
         deadline = time.monotonic() + 900  # a cold numba cache compiles first
