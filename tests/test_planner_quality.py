@@ -191,6 +191,30 @@ def test_replan_mix_counts_the_valid_steps_only():
     assert replan_mix(np.array(["stopped", "converged"], dtype=object))["stopped"] == 0.5
 
 
+def test_violations_by_replan_counts_the_violated_steps_under_the_status_that_led_to_them():
+    from montecarlo.results.stats import REPLAN_STATUSES, summarize, violations_by_replan
+    status = np.array([["", "converged", "recovered", "recovered"], ["", "converged", "converged", "infeasible"],
+                       ["", "converged", "fallback", ""]], dtype=object)
+    valid = status != ""
+    viol = np.zeros(status.shape + (2,), bool)
+    viol[0, 2, 1] = viol[0, 3, :] = True     # two violated steps after `recovered` (one of them twice)
+    viol[1, 3, 0] = True                     # one after `infeasible`
+    viol[2, 3, 0] = True                     # not a step: not counted
+    by = violations_by_replan(status, viol, valid)
+    assert list(by) == list(REPLAN_STATUSES)
+    assert by["converged"] == {"steps": 4, "violated": 0, "rate": 0.0, "share": 0.0}
+    assert by["recovered"] == {"steps": 2, "violated": 2, "rate": 1.0, "share": pytest.approx(2 / 3)}
+    assert by["infeasible"] == {"steps": 1, "violated": 1, "rate": 1.0, "share": pytest.approx(1 / 3)}
+    assert by["fallback"]["steps"] == 1 and by["max_iterations"] == {"steps": 0, "violated": 0, "rate": None,
+                                                                     "share": 0.0}
+    s = summarize(np.ones(3, bool), viol, valid, np.zeros(status.shape + (4,), bool), np.zeros(status.shape, bool),
+                  np.full(status.shape, 4.0), np.ones(status.shape), 0.98, status=status)
+    assert s["violations_by_replan"] == by
+    assert sum(v["violated"] for v in by.values()) == round(s["time_average_violation"] * valid.sum())
+    quiet = violations_by_replan(status, np.zeros_like(viol), valid)
+    assert all(v["share"] is None for v in quiet.values())
+
+
 @pytest.mark.slow
 def test_validate_reports_the_replan_status_mix(tmp_path, capsys):
     """``validate --json`` carries each method's replan status mix, equal to the stored statuses."""
@@ -213,6 +237,12 @@ def test_validate_reports_the_replan_status_mix(tmp_path, capsys):
     assert cli.main(["validate", str(path), "--resume", "--out", str(out)]) == 0
     row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("replans")]
     assert len(row) == 1 and f"{100 * mix['converged']:.0f}" in row[0]
+    assert cli.main(["validate", str(path), "--resume", "--out", str(out), "--json"]) == 0
+    after = json.loads(capsys.readouterr().out)
+    by = after["methods"]["cilqg"]["violations_by_replan"]
+    hit = a["state_viol"].any(axis=2)[a["valid"]]
+    for name, v in by.items():
+        assert v["steps"] == int(np.sum(stored == name)) and v["violated"] == int(hit[stored == name].sum())
 
 
 # =========================================================================== cold starts into an obstacle

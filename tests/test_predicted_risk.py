@@ -68,3 +68,36 @@ def test_a_method_without_a_predicted_covariance_expects_nothing():
     E, K = 2, 3
     a = _arrays(np.full((E, K, 2), np.nan), np.full((E, K, 2, 2), np.nan), np.zeros((E, K, 1), bool))
     assert predicted_risk(a, [StaticObstacle(BOX, 1.0)]) == {}
+
+
+def test_the_risk_by_replan_splits_the_expected_and_observed_violations_by_the_status_of_the_step():
+    """`risk_by_replan`: each step counted under the status of the replan that led to it, the
+    statuses in `REPLAN_STATUSES` order, and the parts adding up to `predicted_risk`."""
+    from montecarlo.reporting.derived import risk_by_replan
+    E, K = 4, 5
+    mean = np.tile([28.0, -1.5], (E, K, 1))
+    sigma = np.array([0.2, 0.4, 0.2, 0.4])[:, None] * np.ones((E, K))
+    cov = np.einsum("ek,ab->ekab", sigma ** 2, np.eye(2))
+    viol = np.zeros((E, K, 1), bool)
+    viol[1, 2:, 0] = True                     # three violations after `recovered` replans
+    viol[0, 3, 0] = True                      # one after a `converged` one
+    a = _arrays(mean, cov, viol)
+    a["status"] = np.full((E, K), "", object)
+    a["status"][:, 1:] = "converged"
+    a["status"][1, 2:] = "recovered"
+    a["status"][3, 1:] = "infeasible"
+    mean[2, 4] = np.nan                       # a fallback step: no plan, no prediction
+    a["status"][2, 4] = "fallback"
+    by = risk_by_replan(a, [StaticObstacle(BOX, 0.8)])
+    assert list(by) == ["converged", "infeasible", "recovered"]
+    assert [by[s]["steps"] for s in by] == [4 + 1 + 3, 4, 3]
+    assert [by[s]["observed"] for s in by] == [1, 0, 3]
+    tail = {0.2: norm.cdf(0.3 / 0.2), 0.4: norm.cdf(0.3 / 0.4)}   # Phi((margin - distance) / sigma)
+    assert by["converged"]["predicted"] == pytest.approx(4 * tail[0.2] + 1 * tail[0.4] + 3 * tail[0.2])
+    assert by["recovered"]["predicted"] == pytest.approx(3 * tail[0.4])
+    assert by["infeasible"]["predicted"] == pytest.approx(4 * tail[0.4])
+    total = predicted_risk(a, [StaticObstacle(BOX, 0.8)])[0]
+    assert sum(v["observed"] for v in by.values()) == total["observed"]
+    assert sum(v["predicted"] for v in by.values()) == pytest.approx(total["predicted"])
+    a["pred_mean"][:] = np.nan
+    assert risk_by_replan(a, [StaticObstacle(BOX, 0.8)]) == {}

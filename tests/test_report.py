@@ -282,6 +282,22 @@ def test_the_fan_shows_every_obstacle_whole(campaign):
         pyplot().close(fig)
 
 
+def test_the_violations_by_replan_table_comes_from_the_stored_statuses(campaign, md_report):
+    from montecarlo.reporting.derived import risk_by_replan
+    from montecarlo.reporting.data import stored_scenario
+    _, text = md_report
+    header, rows = _table_rows(text, "method | replan status | steps")
+    with Store(campaign) as st:
+        obstacles = stored_scenario(st.run_meta()).obstacles
+        by = risk_by_replan(st.arrays("cilqg"), obstacles)
+    assert [r[1].strip("`") for r in rows] == list(by) and {r[0].strip("`") for r in rows} == {"cilqg"}
+    seen = sum(v["observed"] for v in by.values())
+    for r in rows:
+        v = by[r[1].strip("`")]
+        assert r[2].startswith(f"{v['steps']} (") and int(r[3]) == v["observed"] and r[4] == f"{v['predicted']:.1f}"
+        assert r[6] == (f"{v['observed'] / seen:.1%}" if seen else "—")
+
+
 def test_the_expected_violations_table_comes_from_the_stored_predictions(campaign, md_report):
     from montecarlo.reporting.derived import predicted_risk
     from montecarlo.reporting.data import stored_scenario

@@ -78,6 +78,8 @@ def _cells(s):
         nees_txt,
         " / ".join(_num(sm[k], ".1f") for k in ("mean", "p95", "max")),
         _replans(s.get("replans")),
+        _after(s.get("violations_by_replan"), "rate"),
+        _after(s.get("violations_by_replan"), "share"),
         "-" if s.get("replans_blocked") is None else f"{100.0 * s['replans_blocked']:.1f} %",
         _relaxation(s.get("recovery_relaxation")),
         _progress(s.get("progress")),
@@ -125,6 +127,15 @@ def _replans(mix):
     return " / ".join(f"{100.0 * share:.0f}" for share in mix.values()) + " %"
 
 
+def _after(by, key):
+    """`_replans`' order for `violations_by_replan`'s ``rate`` (violated steps per step after each
+    status, in %, to two decimals) or ``share`` (of all violated steps, in %); ``-`` where undefined."""
+    if not by:
+        return "-"
+    digits = ".2f" if key == "rate" else ".0f"
+    return " / ".join("-" if v[key] is None else f"{100.0 * v[key]:{digits}}" for v in by.values()) + " %"
+
+
 def _relaxation(r):
     """The recovered replans' relaxation (notes N30) as ``p50 / p95 m``, ``-`` when there is none."""
     if not r or not r["n"]:
@@ -145,7 +156,8 @@ def _stopping(st, interval=None):
 
 _ROW_LABELS = ("episodes", "failed", "max step violation rate", "  worst step / constraint", "episode violation [95%]",
                "collision rate", "control violation rate", "NEES mean [95% band]", "solve ms mean / p95 / max",
-               "replans conv / infeas / recov / maxit / fallback", "  plan stops before an obstacle",
+               "replans conv / infeas / recov / maxit / fallback", "  violated steps after each, per step",
+               "  share of all violated steps", "  plan stops before an obstacle",
                "  recovered: relaxation p50 / p95",
                "reached stop distance / mean time", "verdict", "  episodes to settle",
                "  pairs left out: too few trials", "  stopping rule")

@@ -1,7 +1,8 @@
 """Quantities the report derives from a method's arrays and summary (no plotting, no text).
 
 `calibration` of the plan's one-step prediction, `predicted_risk` (the violations the plans
-themselves expect, against those observed), `episode_extremes` and `worst_episodes` (the
+themselves expect, against those observed) and `risk_by_replan` (the same by the status of the
+replan that led to each step), `episode_extremes` and `worst_episodes` (the
 episodes with the largest state margin), `per_step_band` (the per-step violation rate with its
 intervals, from the summary's real counts), `sequential_track` (the until-settled test look by
 look), `fan_selection` (which paths the fan draws), the solve times (`solve_values`, `cold_solves`)
@@ -13,9 +14,9 @@ from scipy.stats import norm
 from cilqg.geometry import signed_distances
 
 from ..results.sequential import confidence_band, pair_counts
-from ..results.stats import clopper_pearson
+from ..results.stats import REPLAN_STATUSES, clopper_pearson
 
-__all__ = ["calibration", "predicted_risk", "episode_extremes", "worst_episodes", "per_step_band",
+__all__ = ["calibration", "predicted_risk", "risk_by_replan", "episode_extremes", "worst_episodes", "per_step_band",
            "sequential_track", "fan_selection", "solve_values", "cold_solves", "progress", "WORST_PER_METHOD"]
 
 WORST_PER_METHOD = 3         # episodes listed (and drawn) per method among the worst
@@ -63,6 +64,28 @@ def calibration(a):
     return out
 
 
+def _one_step_risk(a, obstacles):
+    """The steps the plans predicted (ok episodes, valid steps with a finite ``pred_cov``): their
+    ``(e, k)`` and, per static obstacle (columns), whether its margin was violated there and the
+    probability the plan that led there gave it (`predicted_risk`); None when there is none."""
+    ok = np.asarray(a["episodes_ok"], bool)
+    valid = np.asarray(a["valid"], bool)[ok]
+    mean, P = a["pred_mean"][ok], a["pred_cov"][ok]
+    with np.errstate(invalid="ignore"):
+        use = valid & np.all(np.isfinite(mean), axis=-1) & np.all(np.isfinite(P), axis=(-1, -2)) & (
+            P[..., 0, 0] + P[..., 1, 1] > 0)
+    if not use.any():
+        return None
+    e, k = np.nonzero(use)
+    viol = np.asarray(a["state_viol"], bool)[ok][e, k][:, :len(obstacles)]
+    prob = np.empty(viol.shape)
+    for i, obstacle in enumerate(obstacles):
+        phi, grad = signed_distances(mean[e, k], obstacle.vertices)
+        sigma = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", grad, P[e, k], grad), 1e-30))
+        prob[:, i] = norm.cdf((float(obstacle.margin) - phi) / sigma)
+    return e, k, viol, prob
+
+
 def predicted_risk(a, obstacles):
     """The violations of each static obstacle's margin that the plans themselves expected, against
     those observed (ok episodes, valid steps with a finite ``pred_cov``); ``obstacles``: the
@@ -76,27 +99,38 @@ def predicted_risk(a, obstacles):
     rightly has observed ~ predicted; observed > predicted means they plan with an over-confident
     belief.  Empty for a method that predicts no covariance.
     """
-    ok = np.asarray(a["episodes_ok"], bool)
-    valid = np.asarray(a["valid"], bool)[ok]
-    mean, P = a["pred_mean"][ok], a["pred_cov"][ok]
-    with np.errstate(invalid="ignore"):
-        use = valid & np.all(np.isfinite(mean), axis=-1) & np.all(np.isfinite(P), axis=(-1, -2)) & (
-            P[..., 0, 0] + P[..., 1, 1] > 0)
-    if not use.any():
+    risk = _one_step_risk(a, obstacles)
+    if risk is None:
         return {}
-    e, k = np.nonzero(use)
-    trials = np.bincount(k, minlength=valid.shape[1])
-    viol = np.asarray(a["state_viol"], bool)[ok][e, k]
+    e, k, viol, prob = risk
+    trials = np.bincount(k, minlength=a["valid"].shape[1])
     out = {}
-    for i, obstacle in enumerate(obstacles):
-        phi, grad = signed_distances(mean[e, k], obstacle.vertices)
-        sigma = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", grad, P[e, k], grad), 1e-30))
-        prob = norm.cdf((float(obstacle.margin) - phi) / sigma)
+    for i in range(len(obstacles)):
         seen = viol[:, i]
         with np.errstate(invalid="ignore", divide="ignore"):
-            out[i] = {"observed": int(seen.sum()), "predicted": float(prob.sum()), "trials": trials,
+            out[i] = {"observed": int(seen.sum()), "predicted": float(prob[:, i].sum()), "trials": trials,
                       "observed_rate": np.bincount(k, weights=seen, minlength=len(trials)) / trials,
-                      "predicted_rate": np.bincount(k, weights=prob, minlength=len(trials)) / trials}
+                      "predicted_rate": np.bincount(k, weights=prob[:, i], minlength=len(trials)) / trials}
+    return out
+
+
+def risk_by_replan(a, obstacles):
+    """`predicted_risk` summed by the planner status of the replan that led to each step:
+    ``{status: {"steps", "observed", "predicted"}}`` over the static obstacles' margins (the steps
+    with a prediction, the statuses in `REPLAN_STATUSES` order).  It tells whether the plans that met
+    their chance constraints ran at the risk they planned for, and how much of the violation the
+    replans that could not meet them (``infeasible``, ``recovered``) carry.  Empty as `predicted_risk`."""
+    risk = _one_step_risk(a, obstacles)
+    if risk is None or not len(obstacles):
+        return {}
+    e, k, viol, prob = risk
+    status = np.asarray(a["status"], dtype=object)[np.asarray(a["episodes_ok"], bool)][e, k]
+    out = {}
+    seen = set(status.tolist())
+    for name in [n for n in REPLAN_STATUSES if n in seen] + sorted(seen - set(REPLAN_STATUSES)):
+        mine = status == name
+        out[name] = {"steps": int(mine.sum()), "observed": int(viol[mine].sum()),
+                     "predicted": float(prob[mine].sum())}
     return out
 
 

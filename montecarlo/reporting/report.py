@@ -26,7 +26,8 @@ Sections (`SECTIONS`; one row / panel per method in each), verdicts first:
    ``d2 = r^T P^-1 r`` with ``r = true_xy_k - pred_mean_k`` is chi-square with 2 dof (mean 2) if
    the prediction is calibrated; plus the empirical / predicted variance along and across the
    heading, and the violations of each static obstacle's margin the plans expected against those
-   observed (`derived.predicted_risk`).
+   observed (`derived.predicted_risk`), also by the status of the replan that led to each step
+   (`derived.risk_by_replan`).
 8. Worst episodes (``worst_margins.png``): the episodes with the largest state margin (positive =
    violated, metres), and the Rerun viewer's picture of their recordings when the episode was
    recorded and a headless screenshot can be taken (`montecarlo.recording.viewer.screenshot`).
@@ -53,7 +54,7 @@ from ..files import atomic_write
 from ..recording.viewer import ScreenshotUnavailable, screenshot
 from .data import constraint_names, load_campaign, sequential_state, stored_scenario
 from .importance import section_importance
-from .derived import calibration, predicted_risk, sequential_track, worst_episodes
+from .derived import calibration, predicted_risk, risk_by_replan, sequential_track, worst_episodes
 from .document import Doc
 from .fan import plot_fan
 from .paper import PAPER_TABLE_I
@@ -130,6 +131,7 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
               for md in seq}
     cals = {md.name: calibration(md.a) for md in data}
     risks = {md.name: predicted_risk(md.a, scenario.obstacles) if scenario is not None else {} for md in data}
+    by_replan = {md.name: risk_by_replan(md.a, scenario.obstacles) if scenario is not None else {} for md in data}
     worst = {md.name: worst_episodes(md) for md in data}
     plot_violation(data, p, dt, files["violation"])
     if seq:
@@ -156,7 +158,8 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     section_nees(doc, data, rel)
     section_solve(doc, meta, data, rel)
     section_iterations(doc, data, rel)
-    section_calibration(doc, data, cals, p, rel, risks, constraint_names(meta, data[0].a["state_viol"].shape[2]))
+    section_calibration(doc, data, cals, p, rel, risks, constraint_names(meta, data[0].a["state_viol"].shape[2]),
+                        by_replan)
     section_worst(doc, run_dir, meta, data, worst, shots, rel)
     section_params(doc, meta, data, store_file, run_dir)
     return doc

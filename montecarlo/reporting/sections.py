@@ -318,9 +318,10 @@ def section_iterations(doc, data, rel):
                                                          "recovered: relaxation p50 / p95 [m]"], statuses)
 
 
-def section_calibration(doc, data, cals, p, rel, risks=None, names=()):
+def section_calibration(doc, data, cals, p, rel, risks=None, names=(), by_replan=None):
     """Calibration of the one-step position prediction (`montecarlo.reporting.derived.calibration`), and
-    the violations the plans expected against those observed (`derived.predicted_risk`)."""
+    the violations the plans expected against those observed (`derived.predicted_risk`), also by the
+    status of the replan that led to the step (`derived.risk_by_replan`)."""
     doc.h(2, SECTIONS[6])
     doc.img(rel("calibration"), "Normalized squared one-step prediction residual and its distribution")
     doc.p("At each step k the plan made at step k − 1 predicts the position as N(pred_mean_k, P_k) (its mean "
@@ -368,6 +369,21 @@ def section_calibration(doc, data, cals, p, rel, risks=None, names=()):
               "episodes the ratio varies far more than a Poisson count would.")
         doc.table(("method", "constraint", "violations observed", "expected by the plans", "observed / expected",
                    "step k", "rate at k: observed / expected"), rows)
+    rows = []
+    for md in data:
+        by = (by_replan or {}).get(md.name, {})
+        steps, seen = sum(v["steps"] for v in by.values()), sum(v["observed"] for v in by.values())
+        rows += [(f"`{md.name}`", f"`{name}`", f"{v['steps']} ({v['steps'] / steps:.1%})", v["observed"],
+                  f"{v['predicted']:.1f}", f"{v['observed'] / v['predicted']:.2f}" if v["predicted"] > 0 else "—",
+                  f"{v['observed'] / seen:.1%}" if seen else "—") for name, v in by.items()]
+    if rows:
+        doc.p("The same by the status of the replan whose control led to the step: the steps after replans that "
+              "met their chance constraints (`converged`) against those after replans that could not (`infeasible`; "
+              "`recovered`, within a relaxation). The promise holds after a replan whose plan meets its constraints "
+              "and whose belief is right; the share of the violations that follow the others is what their "
+              "infeasibility costs.")
+        doc.table(("method", "replan status", "steps", "violations observed", "expected by the plans",
+                   "observed / expected", "share of the violations"), rows)
 
 
 def section_worst(doc, run_dir, meta, data, worst, shots, rel):

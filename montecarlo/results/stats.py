@@ -190,6 +190,29 @@ def replan_mix(status, valid=None):
     return {name: _fraction(int((seen == name).sum()), seen.size) for name in names}
 
 
+def violations_by_replan(status, state_viol, valid):
+    """Where the violations come from: the steps by the planner status of the replan whose control
+    led to them (a step's status is that of the plan applied to reach it, `montecarlo.results.store`).
+
+    ``{status: {"steps", "violated", "rate", "share"}}`` over the statuses of `replan_mix`:
+    ``steps`` reached after a replan of that status, ``violated`` those where the true state
+    violates any state constraint, ``rate = violated / steps`` and ``share = violated`` over all
+    violated steps (None where undefined).  A status whose replans meet their chance constraints
+    has a rate of at most about ``1 - p`` per constraint; the replans that could not meet them
+    (``infeasible``, ``recovered``) carry the rest."""
+    status = np.asarray(status, dtype=object)
+    sel = np.asarray(valid, bool) & (status != "")
+    hit = np.asarray(state_viol, bool).any(axis=2)[sel]
+    seen = status[sel]
+    total = int(hit.sum())
+    out = {}
+    for name in replan_mix(status, valid):
+        mine = seen == name
+        n, v = int(mine.sum()), int(hit[mine].sum())
+        out[name] = {"steps": n, "violated": v, "rate": _fraction(v, n), "share": _fraction(v, total)}
+    return out
+
+
 def progress_summary(episodes_ok, valid, episode_steps, dt):
     """How far the measured episodes got: ``{"reached_stop", "time_to_stop_s": {mean, p50, p95}}``.
 
@@ -230,7 +253,8 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
     (``episodes_ok = False``) are dropped before anything else; a pair ``(k, i)`` has
     ``trials[k] = #episodes reaching step k`` and ``counts[k, i] = #those violating i at k``;
     the verdict tests ``counts/trials`` against ``target = 1 - p`` with family-wise ``confidence``.
-    ``status`` (the per-step planner statuses, optional) adds ``replans``, their `replan_mix`;
+    ``status`` (the per-step planner statuses, optional) adds ``replans``, their `replan_mix`, and
+    ``violations_by_replan`` (`violations_by_replan`);
     ``blocked_by`` (per step, the obstacle the plan did not get past, or ``""``) adds
     ``replans_blocked``, the share of those replans whose plan did not get past an obstacle;
     ``relaxation`` (per step, the largest slack of a ``recovered`` plan's relaxation, notes N30) adds
@@ -247,6 +271,7 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
     if status is not None:
         status = np.asarray(status, dtype=object)[ok]
         replans["replans"] = replan_mix(status, valid)
+        replans["violations_by_replan"] = violations_by_replan(status, sv, valid)
         if blocked_by is not None:
             replanned = valid & (status != "")
             stopped = replanned & (np.asarray(blocked_by, dtype=object)[ok] != "")
