@@ -7,6 +7,8 @@ import pytest
 from montecarlo import cli
 from montecarlo.results.compare import closed_loop_cost, compare_runs, passed_obstacles
 from montecarlo.reporting.data import stored_scenario
+from montecarlo.results.stats import arrays_summary
+from montecarlo.results.store import Store
 from montecarlo.runs.campaign import run_campaign
 from scenarios.loader import load, loads
 
@@ -52,6 +54,11 @@ def test_compare_rows_and_cli(scenario_file, tmp_path, capsys):
     for r in rows:
         assert r["episodes"] == 3 and 0.0 <= r["infeasible_replans"] <= 1.0 and r["tracking_cost_mean"] > 0.0
         assert r["verdict"] in ("holds", "violated", "inconclusive")
+        with Store(out, readonly=True) as st:
+            by = arrays_summary(st.arrays(r["method"]), p=0.98)["violations_by_replan"]
+        unmet = by["infeasible"]["violated"] + by["recovered"]["violated"]
+        seen = sum(v["violated"] for v in by.values())
+        assert r["unmet_violation_share"] == (pytest.approx(unmet / seen) if seen else None)
     assert cli.main(["compare", str(out), "--json"]) == 0
     assert [r["method"] for r in json.loads(capsys.readouterr().out)] == ["cilqr", "cilqg-cl"]
     assert cli.main(["compare", str(out)]) == 0

@@ -7,6 +7,8 @@ Per (scenario, method) row, from the store alone (the scenario is rebuilt from i
 * the episode-violation rate, the shares of infeasible (unrecovered) and of recovered replans
   (`stats.replan_mix`, notes N30), and in the JSON (``blocked_replans``) the share of replans whose
   plan did not get past an obstacle;
+* ``unmet_violation_share``: the share of the violated steps that follow a replan whose plan did
+  not meet its chance constraints (``infeasible`` or ``recovered``, `stats.violations_by_replan`);
 * ``passed``: the share of episodes whose vehicle got past every static obstacle (its progress
   along the reference beyond the far end of the obstacle's margin), None without static obstacles;
 * the time to the stop distance, its median over all episodes with the ones that never reached it
@@ -78,6 +80,14 @@ def closed_loop_cost(scenario, true_state, control, valid):
     return out
 
 
+def _unmet_share(by):
+    """The share of the violated steps that follow an ``infeasible`` or ``recovered`` replan (None
+    without a violated step)."""
+    if not by or all(v["share"] is None for v in by.values()):
+        return None
+    return sum(by[name]["share"] for name in ("infeasible", "recovered") if name in by)
+
+
 def _row(store, method, scenario, meta):
     a = store.arrays(method)
     s = arrays_summary(a, p=scenario.p, state_names=meta.get("state_names"), scenario=scenario)
@@ -100,6 +110,7 @@ def _row(store, method, scenario, meta):
         "recovered_replans": (s.get("replans") or {}).get("recovered"),
         "max_iterations_replans": (s.get("replans") or {}).get("max_iterations"),
         "blocked_replans": s.get("replans_blocked"),
+        "unmet_violation_share": _unmet_share(s.get("violations_by_replan")),
         "passed": None if passed is None else float(passed.mean()),
         "reached_stop": s["progress"]["reached_stop"],
         "time_to_stop_median_s": float(np.median(t_stop)) if len(t_stop) else None,
@@ -129,7 +140,8 @@ def _pct(x, digits=2):
 def format_comparison(rows):
     """A Markdown table of `compare_runs` rows."""
     head = ("| scenario | method | episodes | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
-            "| episode violation | infeasible / recovered / max-iter replans | passed obstacles "
+            "| episode violation | infeasible / recovered / max-iter replans | violations after those unmet "
+            "| passed obstacles "
             "| time to stop (median) | progress speed | tracking cost | solve ms mean / p95 |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -141,7 +153,7 @@ def format_comparison(rows):
             f"| {r['scenario']}", r["method"], str(r["episodes"]), worst, band,
             f"{r['verdict'] or 'no verdict'} ({r['undersampled']} of {r['pairs']})", _pct(r["episode_violation"], 1),
             f"{_pct(r['infeasible_replans'], 1)} / {_pct(r['recovered_replans'], 1)} / "
-            f"{_pct(r['max_iterations_replans'], 1)}",
+            f"{_pct(r['max_iterations_replans'], 1)}", _pct(r["unmet_violation_share"], 1),
             _pct(r["passed"], 1), "-" if t is None else ("> limit" if not np.isfinite(t) else f"{t:.1f} s"),
             "-" if r["progress_speed_mean"] is None else f"{r['progress_speed_mean']:.2f} m/s",
             "-" if r["tracking_cost_mean"] is None else f"{r['tracking_cost_mean']:.1f}",
