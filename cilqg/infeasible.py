@@ -50,6 +50,7 @@ class ColdRuns(NamedTuple):
 
 
 ZERO, BRAKING = 0, 1
+START_GIVEN = -1  # `plan`'s ``source``: its plan comes from the start it was handed, else from cold run ZERO or BRAKING
 
 
 def cold_runs(N):
@@ -139,7 +140,7 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
 
 
 @njit
-def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs):
+def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs, source):
     """Algorithm 1 from the warm start, with the documented way out of an infeasible start (notes N19-N20, N30).
 
     ``U1``: a second warm start (the previous plan followed in closed loop, notes N25), or an empty
@@ -154,9 +155,12 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     the relaxation.  Either way the caller gets controls and a status.
 
     ``runs``: the cold runs of this solve so far (`ColdRuns`); a start of the same solve that needs
-    one again takes it from there (`cold_run`).
+    one again takes it from there (`cold_run`).  ``source`` ``(1,)`` receives where the plan returned
+    comes from: ``START_GIVEN`` (the start handed in, or its recovery) or the cold run ``ZERO`` or
+    ``BRAKING`` that replaced it.
     """
     relax[:] = 0.0
+    source[0] = START_GIVEN
     N, nc = U0.shape[0], n_state_constraints(obstacles)
     if U1.shape[0] != N:
         start = fresh_start(N, nc, u_lo, u_hi)
@@ -205,6 +209,7 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
         if retry.max_constraint < result.max_constraint:
             X[:], U[:], Sigma[:] = Xb, Ub, Sb
             result = retry
+            source[0] = attempt
         result = with_iterations(result, outer, inner)
     if result.status == STATUS_INFEASIBLE and settings.recover:
         result = recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, result, relax)
@@ -213,18 +218,21 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
 
 @njit
 def _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax,
-                    runs):
+                    runs, source):
     return plan(x0, U0, U1, ref, Qk, Rm, Belief(*belief), Obstacles(*obstacles), u_lo, u_hi, Settings(*settings),
-                X, U, Sigma, Timer(*timer), relax, ColdRuns(*runs))
+                X, U, Sigma, Timer(*timer), relax, ColdRuns(*runs), source)
 
 
-def run_plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs=None):
+def run_plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs=None,
+             source=None):
     """`plan` called from Python; returns its `Result`.  ``runs``: the `ColdRuns` of the solve this
-    run belongs to (default: none yet, `cold_runs`).
+    run belongs to (default: none yet, `cold_runs`); ``source``: an int ``(1,)`` array that receives
+    `plan`'s ``source`` (default: none kept).
 
     The named tuples cross into numba as plain tuples and are named again inside: numba types a
     plain tuple in its C dispatcher but a named tuple in Python, some microseconds a call.
     """
     runs = cold_runs(U0.shape[0]) if runs is None else runs
+    source = np.zeros(1, np.int64) if source is None else source
     return _plan_of_tuples(x0, U0, U1, ref, Qk, Rm, tuple(belief), tuple(obstacles), u_lo, u_hi, tuple(settings),
-                           X, U, Sigma, tuple(timer), relax, tuple(runs))
+                           X, U, Sigma, tuple(timer), relax, tuple(runs), source)

@@ -11,7 +11,7 @@ from .belief import COV_CLOSED, COV_NONE, COV_OPEN, COV_PRIOR, Belief, covarianc
 from .chance import Obstacles, control_chance_constraint, n_state_constraints, state_constraints, tightening
 from .model import NU, NX, curvature
 from . import solver as _k
-from .infeasible import cold_runs, run_plan
+from .infeasible import BRAKING, ZERO, cold_runs, run_plan
 from .timing import PHASE_NAMES, timer as phase_timer
 from .guess import blocking_obstacle, detours, obstacle_gates, track
 from .ilqr import plan_tracking_cost
@@ -189,6 +189,7 @@ class Plan:
     relaxation: float = 0.0   # status ``recovered``: the largest slack of its relaxed constraints [m] (notes N30)
     relaxed_steps: int = 0    # and the last step with a relaxed constraint
     refine_iterations: int = 0  # outer iterations of the belief-coupled refinement (0: not refined, notes N31)
+    start: str = ""           # the start the plan comes from (`PLAN_STARTS`): Algorithm 1 ran from it, then recovered
 
     @property
     def blocked(self):
@@ -247,14 +248,19 @@ def control_bounds(problem, method):
 
 _NO_START = np.zeros((0, NU))  # `infeasible.plan` without a second warm start
 
+#: Where a plan comes from (`Plan.start`): the warm start (the previous plan shifted, or followed from
+#: the new mean), zero controls, the braking sequence (notes N20), or a detour (N26).
+PLAN_STARTS = ("warm", "cold", "braking", "detour")
+_FROM_COLD_RUN = {ZERO: "cold", BRAKING: "braking"}
+
 
 def cold_starts(problem, method, u_lo, u_hi, detour=True):
-    """The cold starts of ``problem`` as `solve` runs them, ``(U0, U1, warm)`` each: zero controls, then
+    """The cold starts of ``problem`` as `solve` runs them, ``(U0, U1, warm, name)`` each: zero controls, then
     (``detour``) the detours around any static obstacle the zero-control rollout runs into (`guess.detours`)."""
     N = problem.horizon
     z = problem.z if method.tighten else 0.0
     found = detours(problem, u_lo, u_hi, z, method.covariance) if detour else []
-    return [(U, _NO_START, False) for U in [np.zeros((N, NU))] + found]
+    return [(U, _NO_START, False, "cold" if j == 0 else "detour") for j, U in enumerate([np.zeros((N, NU))] + found)]
 
 
 def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=None, detour=True):
@@ -288,7 +294,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         if warm_states is not None:
             U1 = track(x0, np.ascontiguousarray(warm_states, float), U0, u_lo, u_hi, float(problem.dt),
                        float(problem.wheelbase), np.empty((N + 1, NX)), np.empty((N, NU)))[1]
-        starts = [(U0, U1, True)]
+        starts = [(U0, U1, True, "warm")]
     else:
         starts = cold_starts(problem, m, u_lo, u_hi, detour)
     common = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
@@ -299,20 +305,21 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     nc = n_state_constraints.py_func(common[4])  # the kernel's own count, without a call into numba
     cold = cold_runs(N)  # the cold runs its starts share (notes N29)
 
-    def attempt(U_start, U_alt, from_warm):
-        """One run of Algorithm 1: ``(key, result, X, U, Sigma, blocked, relax)``, the least key the best."""
+    def attempt(U_start, U_alt, from_warm, name):
+        """One run of Algorithm 1 from the start ``name``: ``(key, result, X, U, Sigma, blocked, relax,
+        start)``, the least key the best; ``start``: where its plan comes from (`PLAN_STARTS`)."""
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
-        relax = np.empty((N + 1, nc))
-        r = run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax, cold)
+        relax, source = np.empty((N + 1, nc)), np.empty(1, np.int64)
+        r = run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax, cold, source)
         blocked = blocking_obstacle(problem, X, gates) if compared else None
         key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0,
                r.status != _k.STATUS_RECOVERED, r.cost)
-        return key, r, X, U, Sigma, blocked, relax
+        return key, r, X, U, Sigma, blocked, relax, _FROM_COLD_RUN.get(int(source[0]), name)
 
     runs = [attempt(*start) for start in starts]
     if warm and (runs[0][1].status == _k.STATUS_MAX_ITER or runs[0][5] is not None):
         runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
-    _, r, X, U, Sigma, blocked, relax = min(runs, key=lambda run: run[0])
+    _, r, X, U, Sigma, blocked, relax, start = min(runs, key=lambda run: run[0])
     relaxation = float(relax.max(initial=0.0))
     relaxed_steps = int(np.flatnonzero(relax.max(axis=1) > 0.0)[-1]) if relaxation > 0.0 else 0
     outer = sum(run[1].outer_iterations for run in runs)
@@ -337,7 +344,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 backoffs=r.backoffs, final_backoff=r.final_backoff, profile=prof_dict,
                 blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs),
                 relaxation=relaxation, relaxed_steps=relaxed_steps,
-                refine_iterations=int(refined))
+                refine_iterations=int(refined), start=start)
 
 
 def closed_loop_covariance(problem, states, controls):
