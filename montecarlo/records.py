@@ -40,6 +40,7 @@ class StepRecord:
     obstacle_cov: np.ndarray = None    # (M, N+1, 2, 2) and covariances
     blocked_by: str = ""               # the obstacle the plan does not get past (`cilqg.problem.Plan.blocked_by`)
     relaxation: float = 0.0            # status "recovered": its relaxation's largest slack [m] (`Plan.relaxation`)
+    start: str = ""                    # the start its plan comes from (`cilqg.problem.Plan.start`), "" in a fallback
 
 
 @dataclass

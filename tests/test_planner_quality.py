@@ -243,6 +243,10 @@ def test_validate_reports_the_replan_status_mix(tmp_path, capsys):
     hit = a["state_viol"].any(axis=2)[a["valid"]]
     for name, v in by.items():
         assert v["steps"] == int(np.sum(stored == name)) and v["violated"] == int(hit[stored == name].sum())
+    starts = a["start"][a["valid"]]
+    assert set(starts) <= {"warm", "cold", "braking", "detour"}
+    for name, share in after["methods"]["cilqg"]["replan_starts"].items():
+        assert share == pytest.approx(float(np.mean(starts == name)))
 
 
 # =========================================================================== cold starts into an obstacle

@@ -67,9 +67,11 @@ def _print_replans(rows, as_json):
     if as_json:
         print(json.dumps(rows, indent=1))
         return 0
-    print("replan times [ms]; step: episode wall time per closed-loop step, outside: its part outside the solve")
+    print("replan times [ms]; warm: the share of the plans that come from the warm start and their mean time; step: "
+          "episode wall time per closed-loop step, outside: its part outside the solve")
     print(f"{'scenario':15s} {'method':11s} {'replans':>7s}  {'conv':>5s} {'infeas':>6s} {'recov':>5s} {'maxit':>5s} "
           f"{'fallb':>5s}"
+          f"  {'warm':>5s} {'warm ms':>7s}"
           f"  {'mean':>6s} {'p95':>6s}  {'outer':>5s} {'inner':>5s}  {'cold mean':>9s} {'ratio':>5s}"
           f"  {'step':>6s} {'outside':>7s}")
     for r in rows:
@@ -77,7 +79,9 @@ def _print_replans(rows, as_json):
         pct = [f"{100 * (mix[k] or 0.0):4.1f}%" for k in REPLAN_STATUSES]
         other = {k: v for k, v in mix.items() if k not in REPLAN_STATUSES}
         print(f"{r['scenario']:15s} {r['method']:11s} {r['replans']:7d}  {pct[0]:>5s} {pct[1]:>6s} {pct[2]:>5s} "
-              f"{pct[3]:>5s} {pct[4]:>5s}  {r['mean_ms']:6.3f} {r['p95_ms']:6.3f}  {r['outer_iterations']:5.2f} "
+              f"{pct[3]:>5s} {pct[4]:>5s}  {100 * (r['starts']['warm'] or 0.0):4.1f}% "
+              f"{r['warm_mean_ms'] if r['warm_mean_ms'] is not None else float('nan'):7.3f}"
+              f"  {r['mean_ms']:6.3f} {r['p95_ms']:6.3f}  {r['outer_iterations']:5.2f} "
               f"{r['inner_iterations']:5.2f}  {r['cold_mean_ms']:9.3f} {r['ratio_to_cold']:5.2f}"
               f"  {r['step_ms']:6.3f} {r['outside_solver_ms']:7.3f}"
               + "".join(f"  {k} {100 * v:.1f}%" for k, v in other.items() if v))

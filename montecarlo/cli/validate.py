@@ -80,6 +80,7 @@ def _cells(s):
         _replans(s.get("replans")),
         _after(s.get("violations_by_replan"), "rate"),
         _after(s.get("violations_by_replan"), "share"),
+        _replans(s.get("replan_starts")),
         "-" if s.get("replans_blocked") is None else f"{100.0 * s['replans_blocked']:.1f} %",
         _relaxation(s.get("recovery_relaxation")),
         _progress(s.get("progress")),
@@ -121,8 +122,9 @@ def _undersampled(vd):
 
 
 def _replans(mix):
-    """The replan status mix as ``conv/infeas/recov/maxit/fallback`` percentages (any other status appended)."""
-    if not mix or mix["converged"] is None:
+    """The replan status mix as ``conv/infeas/recov/maxit/fallback`` percentages (any other status appended),
+    or the same of the starts the plans came from (`stats.start_mix`)."""
+    if not mix or next(iter(mix.values())) is None:
         return "-"
     return " / ".join(f"{100.0 * share:.0f}" for share in mix.values()) + " %"
 
@@ -157,7 +159,8 @@ def _stopping(st, interval=None):
 _ROW_LABELS = ("episodes", "failed", "max step violation rate", "  worst step / constraint", "episode violation [95%]",
                "collision rate", "control violation rate", "NEES mean [95% band]", "solve ms mean / p95 / max",
                "replans conv / infeas / recov / maxit / fallback", "  violated steps after each, per step",
-               "  share of all violated steps", "  plan stops before an obstacle",
+               "  share of all violated steps", "  plan from start warm / cold / braking / detour",
+               "  plan stops before an obstacle",
                "  recovered: relaxation p50 / p95",
                "reached stop distance / mean time", "verdict", "  episodes to settle",
                "  pairs left out: too few trials", "  stopping rule")

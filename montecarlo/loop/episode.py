@@ -96,6 +96,7 @@ def _run(scenario, streams, method, result, on_step, keep_plans):
             nees=nees(world.x, ekf.mean, ekf.P), fallback=fallback,
             blocked_by="" if fallback else plan.blocked_by,
             relaxation=0.0 if fallback else plan.relaxation,
+            start="" if fallback else plan.start,
         )
         if keep_plans and plan is not None:
             rec.plan_states, rec.plan_cov = plan.states, plan.cov

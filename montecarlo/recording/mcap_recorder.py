@@ -72,7 +72,7 @@ JSON_SCHEMAS = {
         "k": {"type": "integer"}, "t": _NUM, "status": {"type": "string"}, "solve_ms": _NUM,
         "outer_iterations": {"type": "integer"}, "inner_iterations": {"type": "integer"},
         "fallback": {"type": "boolean"}, "nees": _NUM, "collision": {"type": "boolean"},
-        "blocked_by": {"type": "string"}, "relaxation": _NUM}),
+        "blocked_by": {"type": "string"}, "relaxation": _NUM, "start": {"type": "string"}}),
 }
 
 
@@ -228,7 +228,8 @@ class McapRecorder(RecorderBase):
             **head, "status": str(rec.status), "solve_ms": _finite_or_none(rec.solve_ms),
             "outer_iterations": int(rec.outer_iterations), "inner_iterations": int(rec.inner_iterations),
             "fallback": bool(rec.fallback), "nees": _finite_or_none(rec.nees), "collision": bool(rec.collision),
-            "blocked_by": str(rec.blocked_by), "relaxation": _finite_or_none(rec.relaxation)},
+            "blocked_by": str(rec.blocked_by), "relaxation": _finite_or_none(rec.relaxation),
+            "start": str(getattr(rec, "start", ""))},
             t_ns, seq)
 
     def _step(self, rec):

@@ -29,6 +29,7 @@ def plan_summary(scenario, method):
     return problem, plan, {
         "scenario": scenario.name, "method": method, "p": scenario.p, "horizon": scenario.horizon,
         "dt": scenario.dt, "status": plan.status, "blocked_by": plan.blocked_by or None, "starts": plan.starts,
+        "start": plan.start,
         "solve_ms": plan.solve_ms,
         "outer_iterations": plan.outer_iterations, "inner_iterations": plan.inner_iterations,
         "refine_iterations": plan.refine_iterations, "cost": plan.cost, "barrier_cost": plan.barrier_cost,

@@ -15,7 +15,7 @@ import shlex
 import numpy as np
 from scipy.stats import chi2
 
-from ..results.stats import nees_band
+from ..results.stats import PLAN_STARTS, nees_band, start_mix
 from .data import constraint_names, sequential_state
 from .derived import cold_solves, per_step_band, progress, solve_values
 from .document import (decided_text, fmt_band, fmt_num, fmt_rate, is_sequential, stopping_text, undersampled_text,
@@ -302,10 +302,12 @@ def section_iterations(doc, data, rel):
         stopped = md.a["blocked_by"][sel] != ""
         slack = md.a["relaxation"][sel][st == "recovered"]
         slack = slack[np.isfinite(slack)]
+        starts = start_mix(md.a["start"][sel], np.ones(int(sel.sum()), bool))
         statuses.append([f"`{md.name}`"] + [f"{int(np.sum(st == v))} ({np.mean(st == v):.1%})" if st.size else "—"
                                             for v in names]
                         + [f"{int(stopped.sum())} ({stopped.mean():.1%})" if st.size else "—",
-                           f"{np.median(slack):.3f} / {np.percentile(slack, 95):.3f}" if slack.size else "—"])
+                           f"{np.median(slack):.3f} / {np.percentile(slack, 95):.3f}" if slack.size else "—",
+                           " / ".join("—" if v is None else f"{v:.1%}" for v in starts.values())])
     doc.table(("method", "replans", "inner mean", "inner p50", "inner p95", "inner max", "outer mean", "outer p50",
                "outer max"), rows)
     doc.p("Planner status of the replans (`fallback`: the plan was not finite or the planner raised, and the "
@@ -313,9 +315,12 @@ def section_iterations(doc, data, rel):
           "obstacle the reference passes within the horizon, whatever their status (`Plan.blocked_by`). "
           "`recovered` (CILQG-CL, notes N30): no plan met every chance constraint from the belief, and the plan "
           "applied is the optimum within the least relaxation of the ones it could not meet; its relaxation "
-          "(largest slack) in metres:")
+          "(largest slack) in metres. Where the plans applied come from: the warm start (the previous plan shifted), "
+          "or the cold starts that replaced it when its run ended infeasible, at `max_iterations` or before an "
+          "obstacle (zero controls, the braking sequence, a detour; notes N25, N26, N29):")
     doc.table(["method"] + [f"`{v}`" for v in names] + ["stops before an obstacle",
-                                                         "recovered: relaxation p50 / p95 [m]"], statuses)
+                                                         "recovered: relaxation p50 / p95 [m]",
+                                                         "plan from " + " / ".join(PLAN_STARTS)], statuses)
 
 
 def section_calibration(doc, data, cals, p, rel, risks=None, names=(), by_replan=None):

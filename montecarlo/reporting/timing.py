@@ -13,7 +13,7 @@ from cilqg.problem import shift, shift_states, solve
 from cilqg.timing import PHASE_NAMES
 
 from ..loop.episode import run_episode
-from ..results.stats import replan_mix
+from ..results.stats import replan_mix, start_mix
 from ..warmup import warm_up
 
 __all__ = ["bench", "profile", "replans", "PHASES"]
@@ -67,7 +67,8 @@ def profile(scenario, method, runs):
 def replans(scenario, method, episodes, seed=0, cold_runs=20):
     """The replans of ``episodes`` closed-loop episodes (`montecarlo.loop.episode.run_episode`, each
     warm started from the previous plan shifted), next to ``cold_runs`` cold solves (`bench`) of the
-    scenario's initial belief: the replans' status mix (`replan_mix`), mean and p95 solve time [ms],
+    scenario's initial belief: the replans' status mix (`replan_mix`), where their plans came from
+    (`start_mix`) and the mean time of those from the warm start, mean and p95 solve time [ms],
     mean outer and inner iterations (all replans, and the converged ones), and the ratio of the
     mean replan time to the cold mean.  Throughput: ``step_ms``, the episodes' wall time per
     closed-loop step, of which ``outside_solver_ms`` is spent outside the solve (building the
@@ -80,6 +81,7 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
     steps = [s for r in results for s in r.steps]
     wall_ms, n_steps = 1e3 * sum(r.elapsed_s for r in results), max(len(steps), 1)
     status = np.array([s.status for s in steps], dtype=object)
+    start = np.array([s.start for s in steps], dtype=object)
     ms = np.array([s.solve_ms for s in steps], float)
     outer = np.array([s.outer_iterations for s in steps], float)
     inner = np.array([s.inner_iterations for s in steps], float)
@@ -92,7 +94,8 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
 
     mean_ms = mean(ms[solved])
     return {"scenario": scenario.name, "method": method, "episodes": episodes, "replans": int(status.size),
-            "status": replan_mix(status), "mean_ms": mean_ms,
+            "status": replan_mix(status), "starts": start_mix(start, np.ones(start.shape, bool)),
+            "warm_mean_ms": mean(ms[solved & (start == "warm")]), "mean_ms": mean_ms,
             "p95_ms": float(np.percentile(ms[solved], 95)) if solved.any() else None,
             "outer_iterations": mean(outer[solved]), "inner_iterations": mean(inner[solved]),
             "converged_outer_iterations": mean(outer[conv]), "converged_inner_iterations": mean(inner[conv]),

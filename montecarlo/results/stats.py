@@ -176,6 +176,8 @@ def _solve_stats(solve_ms, valid):
 
 #: The replan statuses every status mix names (`replan_mix`), besides any other the planner reported.
 REPLAN_STATUSES = ("converged", "infeasible", "recovered", "max_iterations", "fallback")
+#: Where a replan's plan comes from (`cilqg.problem.PLAN_STARTS`; ``""`` in a fallback, not counted).
+PLAN_STARTS = ("warm", "cold", "braking", "detour")
 
 
 def replan_mix(status, valid=None):
@@ -187,6 +189,17 @@ def replan_mix(status, valid=None):
     sel = status != "" if valid is None else np.asarray(valid, bool) & (status != "")
     seen = status[sel]
     names = list(REPLAN_STATUSES) + sorted(set(seen.tolist()) - set(REPLAN_STATUSES))
+    return {name: _fraction(int((seen == name).sum()), seen.size) for name in names}
+
+
+def start_mix(start, valid):
+    """Share of each start among the replans that have a plan (`PLAN_STARTS`, then any other seen):
+    where the plans applied come from; ``warm`` below 1 means the warm start was replaced by a cold
+    one (its run ended infeasible, at ``max_iterations`` or before an obstacle).  None shares when
+    no replan says (a fallback, or a store made before the column)."""
+    start = np.asarray(start, dtype=object)
+    seen = start[np.asarray(valid, bool) & (start != "")]
+    names = list(PLAN_STARTS) + sorted(set(seen.tolist()) - set(PLAN_STARTS))
     return {name: _fraction(int((seen == name).sum()), seen.size) for name in names}
 
 
@@ -248,7 +261,7 @@ def _per_step(counts, trials, nees, valid, confidence):
 
 
 def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, solve_ms, p,
-              state_names=None, confidence=0.95, status=None, blocked_by=None, relaxation=None):
+              state_names=None, confidence=0.95, status=None, blocked_by=None, relaxation=None, start=None):
     """One method's campaign summary (see the module docstring).  Failed episodes
     (``episodes_ok = False``) are dropped before anything else; a pair ``(k, i)`` has
     ``trials[k] = #episodes reaching step k`` and ``counts[k, i] = #those violating i at k``;
@@ -258,7 +271,8 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
     ``blocked_by`` (per step, the obstacle the plan did not get past, or ``""``) adds
     ``replans_blocked``, the share of those replans whose plan did not get past an obstacle;
     ``relaxation`` (per step, the largest slack of a ``recovered`` plan's relaxation, notes N30) adds
-    ``recovery_relaxation``, its ``{n, p50, p95, max}`` [m] over the recovered replans.
+    ``recovery_relaxation``, its ``{n, p50, p95, max}`` [m] over the recovered replans; ``start`` (per
+    step, the start its plan came from) adds ``replan_starts``, their `start_mix`.
     """
     ok = np.asarray(episodes_ok, bool)
     valid = np.asarray(valid, bool)[ok]
@@ -282,6 +296,8 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
             replans["recovery_relaxation"] = {"n": int(slack.size), **{
                 key: float(np.percentile(slack, q)) if slack.size else None
                 for key, q in (("p50", 50), ("p95", 95), ("max", 100))}}
+    if start is not None:
+        replans["replan_starts"] = start_mix(np.asarray(start, dtype=object)[ok], valid)
     E, K, C = sv.shape
     names = list(state_names) if state_names is not None else [str(i) for i in range(C)]
 
@@ -346,7 +362,7 @@ def label_crude(summary):
 
 #: The keys of `montecarlo.results.store.Store.arrays` that are the array arguments of `summarize`.
 SUMMARIZE_KEYS = ("episodes_ok", "state_viol", "valid", "control_viol", "collision", "nees", "solve_ms", "status",
-                  "blocked_by", "relaxation")
+                  "blocked_by", "relaxation", "start")
 
 
 def method_summary(store, method, p=None, state_names=None, confidence=0.95, scenario=None):

@@ -24,8 +24,9 @@ Layout (``DIR/campaign.sqlite``, `STORE_FILENAME`; WAL journal, ``synchronous=NO
 * ``status`` of an episode is ``"ok"`` or ``"error"`` (then ``error`` holds the traceback and the
   step rows hold the steps it completed); of a step, the planner's status or ``"fallback"``, and
   ``blocked_by`` the obstacle (``obstacle<i>``) its plan does not get past, ``""`` if none
-  (`cilqg.problem.Plan.blocked_by`), and ``relaxation`` the largest slack a ``recovered`` plan's
-  relaxed constraints were given [m] (0 otherwise; `cilqg.problem.Plan.relaxation`).  A store made
+  (`cilqg.problem.Plan.blocked_by`), ``relaxation`` the largest slack a ``recovered`` plan's
+  relaxed constraints were given [m] (0 otherwise; `cilqg.problem.Plan.relaxation`), and ``start``
+  the start its plan comes from (`cilqg.problem.Plan.start`, ``""`` in a fallback).  A store made
   before these columns gets them (NULL, read as ``""`` and NaN) when opened for writing.
 * ``mcap``/``rrd`` are NULL unless the episode was recorded; then they hold the file's path
   relative to the run directory (set only once the file exists).
@@ -75,16 +76,16 @@ CREATE TABLE IF NOT EXISTS steps (
     method TEXT, idx INTEGER, k INTEGER, t REAL, true_state BLOB, estimate BLOB, cov BLOB, control BLOB,
     applied BLOB, state_margins BLOB, control_margins BLOB, pred_mean BLOB, pred_cov BLOB, status TEXT,
     solve_ms REAL, outer_iterations INTEGER, inner_iterations INTEGER, collision INTEGER, nees REAL,
-    fallback INTEGER, blocked_by TEXT, relaxation REAL, PRIMARY KEY (method, idx, k));
+    fallback INTEGER, blocked_by TEXT, relaxation REAL, start TEXT, PRIMARY KEY (method, idx, k));
 """ + _WEIGHTS_SCHEMA
 
 _EPISODE_COLS = ("method", "idx", "status", "error", "steps", "any_violation", "any_collision",
                  "any_control_violation", "elapsed_s", "mcap", "rrd")
 _STEP_COLS = ("method", "idx", "k", "t", "true_state", "estimate", "cov", "control", "applied", "state_margins",
               "control_margins", "pred_mean", "pred_cov", "status", "solve_ms", "outer_iterations",
-              "inner_iterations", "collision", "nees", "fallback", "blocked_by", "relaxation")
+              "inner_iterations", "collision", "nees", "fallback", "blocked_by", "relaxation", "start")
 # step columns added after the first stores were written: (name, SQL type), migrated on a writable open
-_ADDED_STEP_COLUMNS = (("blocked_by", "TEXT"), ("relaxation", "REAL"))
+_ADDED_STEP_COLUMNS = (("blocked_by", "TEXT"), ("relaxation", "REAL"), ("start", "TEXT"))
 _NAN2 = np.full(2, np.nan)
 _NAN22 = np.full((2, 2), np.nan)
 
@@ -132,7 +133,7 @@ def step_row(method, index, rec):
             _blob(rec.control), _blob(rec.applied), _blob(rec.state_margins), _blob(rec.control_margins),
             _blob(pm), _blob(pc), str(rec.status), _real(rec.solve_ms), int(rec.outer_iterations),
             int(rec.inner_iterations), int(bool(rec.collision)), _real(rec.nees), int(bool(rec.fallback)),
-            str(rec.blocked_by), _real(rec.relaxation))
+            str(rec.blocked_by), _real(rec.relaxation), str(getattr(rec, "start", "")))
 
 
 def _stack(blobs, width):
@@ -339,6 +340,7 @@ class Store:
           ``pred_cov (E, K, 2, 2)``, ``inner_iterations``/``outer_iterations (E, K)`` int,
           ``status (E, K)`` str (``""`` where not valid), ``blocked_by (E, K)`` str (``""`` where the
           plan passes, or not valid), ``relaxation (E, K)`` (NaN where not valid or not stored),
+          ``start (E, K)`` str (``""`` where not valid, a fallback, or not stored),
           ``index (E,)`` int.
 
         Entries where ``valid`` is False are False/0/NaN/"".  ``C`` comes from the stored
@@ -362,7 +364,7 @@ class Store:
             C = len(meta.get("state_names") or [])
         E = len(index)
         K = (max(r[1] for r in rows) + 1) if rows else 1
-        col = list(zip(*rows)) if rows else [()] * 17
+        col = list(zip(*rows)) if rows else [()] * 18
         e = np.searchsorted(index, np.array(col[0], dtype=int))
         k = np.array(col[1], dtype=int)
 
@@ -400,5 +402,7 @@ class Store:
                                (), "", object),
             "relaxation": grid(np.array([np.nan if r is None else r for r in col[16]], dtype=float) if rows
                                else np.zeros(0), (), np.nan, float),
+            "start": grid(np.array([b or "" for b in col[17]], dtype=object) if rows else np.zeros(0, object),
+                          (), "", object),
             "index": index,
         }
