@@ -310,7 +310,8 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         start)``, the least key the best; ``start``: where its plan comes from (`PLAN_STARTS`)."""
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
         relax, source = np.empty((N + 1, nc)), np.empty(1, np.int64)
-        r = run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax, cold, source)
+        r = run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax, runs=cold,
+                     source=source)
         blocked = blocking_obstacle(problem, X, gates) if compared else None
         key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0,
                r.status != _k.STATUS_RECOVERED, r.cost)

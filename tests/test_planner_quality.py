@@ -427,8 +427,8 @@ def test_a_solve_makes_each_cold_run_once(method, monkeypatch):
     import cilqg.problem as P
     from cilqg.infeasible import run_plan
 
-    def unshared(*args):  # every start its own cold runs, as if nothing were kept
-        return run_plan(*args[:-1], None)
+    def unshared(*args, **kw):  # every start its own cold runs, as if nothing were kept
+        return run_plan(*args, **{**kw, "runs": None})
 
     fewer = 0
     for problem, U0, X0 in _closed_loop_problems("two-static", method, 3, 40):
