@@ -183,21 +183,36 @@ def detours(problem, u_lo, u_hi, z=0.0, cov_mode=COV_NONE):
 def obstacle_gates(problem):
     """``(s_end, gates)``: the reference's arc length at its last state, and ``(i, s_in, s_out)`` for
     each static obstacle whose margin comes within ``NEAR_REFERENCE`` of the reference, the arc
-    lengths along the reference where its margin begins and ends (``s_end = None``, no gates: none)."""
+    lengths along the reference where its margin begins and ends (``s_end = None``, no gates: none).
+    The arc lengths are `reference_frame`'s ``along`` of the polygon's vertices, widened by its margin."""
     if not len(problem.polygons):
         return None, []
     obs = problem.obstacle_arrays()
-    near = np.flatnonzero(margins_entered(np.ascontiguousarray(problem.ref[:, :2]), obs.poly_verts, obs.poly_nv,
-                                          obs.poly_margin + NEAR_REFERENCE))
-    if not near.size:
+    n = len(problem.polygons)
+    gate, s_in, s_out = np.empty(n, np.int64), np.empty(n), np.empty(n)
+    s_end, count = _gates(np.ascontiguousarray(problem.ref, float), obs.poly_verts, obs.poly_nv, obs.poly_margin,
+                          NEAR_REFERENCE, gate, s_in, s_out)
+    if not count:
         return None, []
-    s, along, _ = reference_frame(problem, np.vstack([problem.polygons[i] for i in near]))
-    gates, v = [], 0
-    for i in near:
-        margin, n = float(problem.poly_margin[i]), len(problem.polygons[i])
-        gates.append((int(i), along[v:v + n].min() - margin, along[v:v + n].max() + margin))
-        v += n
-    return float(s[-1]), gates
+    return s_end, [(int(gate[g]), s_in[g], s_out[g]) for g in range(count)]
+
+
+@njit
+def _gates(ref, verts, nv, margin, near, gate, s_in, s_out):
+    """`obstacle_gates` on arrays, in one call: the gates into ``gate``, ``s_in``, ``s_out``; returns
+    ``(s_end, number of gates)``."""
+    entered = margins_entered(ref, verts, nv, margin + near)
+    s, along, lateral = np.empty(ref.shape[0]), np.empty(verts.shape[1]), np.empty(verts.shape[1])
+    count = 0
+    for i in range(verts.shape[0]):
+        if not entered[i]:
+            continue
+        _reference_frame(ref, verts[i, :nv[i]], s, along, lateral)
+        gate[count] = i
+        s_in[count] = along[:nv[i]].min() - margin[i]
+        s_out[count] = along[:nv[i]].max() + margin[i]
+        count += 1
+    return s[-1], count
 
 
 def blocking_obstacle(problem, states, gates=None):
@@ -208,9 +223,18 @@ def blocking_obstacle(problem, states, gates=None):
     s_end, gates = obstacle_gates(problem) if gates is None else gates
     if not gates:
         return None
-    end = reference_frame(problem, states[-1:, :2])[1][0]
+    end = _along(np.ascontiguousarray(problem.ref, float), float(states[-1, 0]), float(states[-1, 1]))
     blocked, first = None, np.inf
     for i, s_in, s_out in gates:
         if end < s_out and s_end > s_out and s_in < first:
             blocked, first = i, s_in
     return blocked
+
+
+@njit
+def _along(ref, x, y):
+    """`reference_frame`'s ``along`` of the one point ``(x, y)``."""
+    points, s, along, lateral = np.empty((1, 2)), np.empty(ref.shape[0]), np.empty(1), np.empty(1)
+    points[0, 0], points[0, 1] = x, y
+    _reference_frame(ref, points, s, along, lateral)
+    return along[0]

@@ -477,7 +477,8 @@ def test_the_projection_onto_the_reference_is_the_nearest_states_frame():
     """`guess.reference_frame` against its definition, in numpy: the arc length along the reference
     polyline, and each point's offset from its nearest reference state along and across that
     state's heading."""
-    from cilqg.guess import blocking_obstacle, obstacle_gates, reference_frame
+    from cilqg.geometry import signed_distance
+    from cilqg.guess import NEAR_REFERENCE, blocking_obstacle, obstacle_gates, reference_frame
     for name in ("two-static", "curved-static", "slalom"):
         problem = load(name).problem()
         pos, heading = problem.ref[:, :2], problem.ref[:, 3]
@@ -490,8 +491,16 @@ def test_the_projection_onto_the_reference_is_the_nearest_states_frame():
         assert np.allclose(s, s_ref, atol=1e-12)
         assert np.allclose(along, s_ref[j] + np.sum(rel * t, axis=1), atol=1e-12)
         assert np.allclose(lateral, rel[:, 1] * t[:, 0] - rel[:, 0] * t[:, 1], atol=1e-12)
-        # the gates `solve` finds once give the answers blocking_obstacle finds on its own
+        # the gates: the near obstacles' vertices in that frame, widened by the margin, bit for bit
         plan, gates = solve(problem, "cilqg"), obstacle_gates(problem)
+        near = [i for i, poly in enumerate(problem.polygons)
+                if np.min([signed_distance(p, poly)[0] for p in pos]) < problem.poly_margin[i] + NEAR_REFERENCE]
+        expect = [(i, reference_frame(problem, problem.polygons[i])[1].min() - problem.poly_margin[i],
+                   reference_frame(problem, problem.polygons[i])[1].max() + problem.poly_margin[i]) for i in near]
+        assert gates == ((s[-1], expect) if near else (None, [])) and len(near) >= (name != "curved-static")
+        # blocking_obstacle: the gates `solve` finds once give the answers it finds on its own, and
+        # where the plan's end lies in that frame decides
+        assert blocking_obstacle(problem, plan.states) is None
         for end_x in np.linspace(plan.states[0, 0], plan.states[-1, 0], 7):
             states = plan.states.copy()
             states[:, 0] = np.minimum(states[:, 0], end_x)
