@@ -189,7 +189,7 @@ class Plan:
     relaxation: float = 0.0   # status ``recovered``: the largest slack of its relaxed constraints [m] (notes N30)
     relaxed_steps: int = 0    # and the last step with a relaxed constraint
     refine_iterations: int = 0  # outer iterations of the belief-coupled refinement (0: not refined, notes N31)
-    start: str = ""           # the start the plan comes from (`PLAN_STARTS`): Algorithm 1 ran from it, then recovered
+    start: str = ""           # the start the plan comes from (`PLAN_STARTS`): Algorithm 1's, before any recovery (N30)
 
     @property
     def blocked(self):
@@ -279,8 +279,9 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     compared in the same way with the cold starts (notes N29): a shifted plan can sit in a slow
     basin (a crawl after phase I or a braking fallback) that the outer loop leaves only a little
     per iteration, or not at all.
-    The returned plan always holds controls; its ``status`` says whether the solver converged and
-    ``blocked_by`` whether it stopped before it got past an obstacle.
+    The returned plan always holds controls; its ``status`` says whether the solver converged,
+    ``blocked_by`` whether it stopped before it got past an obstacle, and ``start`` which start it
+    comes from (a warm solve's ``cold`` or ``braking``: its warm start was replaced).
     """
     m = get_method(method) if isinstance(method, str) else method
     N = problem.horizon
