@@ -282,6 +282,18 @@ def test_the_fan_shows_every_obstacle_whole(campaign):
         pyplot().close(fig)
 
 
+def test_the_violations_by_replan_plot_stacks_every_violated_step_once(campaign):
+    from montecarlo.reporting.data import load_campaign
+    from montecarlo.reporting.plots import by_replan_per_step
+    _, _, _, data = load_campaign(campaign)
+    for md in data:
+        trials, counts = by_replan_per_step(md)
+        sel = md.ok[:, None] & md.a["valid"]
+        assert list(trials) == list(sel.sum(axis=0))
+        assert set(counts) == set(md.a["status"][sel].tolist())
+        assert list(sum(counts.values())) == list((sel & md.a["state_viol"].any(axis=2)).sum(axis=0))
+
+
 def test_the_violations_by_replan_table_comes_from_the_stored_statuses(campaign, md_report):
     from montecarlo.reporting.derived import risk_by_replan
     from montecarlo.reporting.data import stored_scenario

@@ -2,6 +2,8 @@
 
 * `plot_violation`: violation rate per step (max over constraints) with its two-sided 95%
   Clopper-Pearson interval, the Šidák-corrected upper bound and the target ``1 - p``;
+* `plot_by_replan`: the rate of violated steps per step, stacked by the status of the replan that
+  led to each (`montecarlo.results.stats.violations_by_replan` step by step);
 * `plot_nees`: mean NEES per step against the chi-square (4 dof) 95% band of the mean;
 * `plot_solve`: solve-time histogram (log scale) with the paper's Table I value;
 * `plot_iterations`: inner and outer iterations per replan;
@@ -13,12 +15,12 @@ The trajectory fan is `montecarlo.reporting.fan`.  matplotlib is imported inside
 import numpy as np
 from scipy.stats import chi2
 
-from ..results.stats import clopper_pearson, nees_band
+from ..results.stats import REPLAN_STATUSES, clopper_pearson, nees_band
 from .derived import per_step_band, solve_values
 from .document import fmt_band, fmt_num
 from .style import RC, TARGET_COLOR, VIOLATION_COLOR, pyplot, save_png
 
-__all__ = ["plot_violation", "plot_nees", "plot_solve", "plot_iterations", "plot_calibration", "plot_worst", "DPI"]
+__all__ = ["plot_violation", "plot_by_replan", "plot_nees", "plot_solve", "plot_iterations", "plot_calibration", "plot_worst", "DPI"]
 
 DPI = 130
 
@@ -104,6 +106,68 @@ def plot_violation(data, p, dt, path):
             ax.tick_params(labelbottom=True)
             _empty_note(ax, md)
         fig.suptitle("State-constraint violation rate per closed-loop step (true state; y-axes differ per panel)")
+        return save_png(fig, path, DPI)
+
+
+#: The colour of each replan status in `plot_by_replan`.
+STATUS_COLORS = {"converged": "#2e8b57", "infeasible": "#d62728", "recovered": "#ff8c00",
+                 "max_iterations": "#8e44ad", "fallback": "0.4"}
+
+
+def by_replan_per_step(md):
+    """``(trials (K,), {status: (K,) violated steps})``: per step, the ok episodes that reach it and
+    those whose true state there violates a state constraint, by the status of the replan that led
+    to the step (`REPLAN_STATUSES` order, then any other status seen)."""
+    sel = md.ok[:, None] & md.a["valid"]
+    hit = sel & md.a["state_viol"].any(axis=2)
+    status = md.a["status"]
+    seen = set(status[sel].tolist())
+    names = [s for s in REPLAN_STATUSES if s in seen] + sorted(seen - set(REPLAN_STATUSES))
+    return sel.sum(axis=0), {s: (hit & (status == s)).sum(axis=0) for s in names}
+
+
+def plot_by_replan(data, p, dt, path):
+    """The rate of violated steps per step, stacked by the status of the replan that led to each."""
+    plt = pyplot()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    with plt.rc_context(RC):
+        fig, axes = _grid(plt, len(data), sharey=False)
+        for md, ax in zip(data, axes):
+            trials, counts = by_replan_per_step(md)
+            has = trials > 0
+            t = step_times(len(trials), dt)
+            below, handles = np.zeros(len(trials)), []
+            for name, c in counts.items():
+                rate = np.where(has, c / np.maximum(trials, 1), 0.0)
+                color = STATUS_COLORS.get(name, "0.7")
+                ax.fill_between(t, below, below + rate, step="mid", color=color, alpha=0.8, lw=0)
+                below += rate
+                handles.append(Patch(fc=color, alpha=0.8, label=f"after `{name}` replans: {int(c.sum())} steps"))
+            ax.axhline(1.0 - p, color=TARGET_COLOR, lw=1.4, ls=":")
+            handles.append(Line2D([], [], color=TARGET_COLOR, lw=1.4, ls=":", label=f"1 − p = {1.0 - p:.3g} (per constraint)"))
+            # scale to the steps most episodes reach; the few long episodes' rates may clip
+            dense = has & (trials >= 0.25 * max(int(trials.max()), 1))
+            top = float(below[dense].max()) if dense.any() else 0.0
+            ax.set_ylim(0.0, max(top, 2.0 * (1.0 - p)) * 1.6)   # the upper part for the legend
+            leg_ax = ax
+            if np.any(has) and trials[has].min() < trials[has].max():
+                tw = ax.twinx()
+                tw.step(t[has], trials[has], where="mid", color="0.5", lw=1.0, ls=(0, (1, 1)))
+                tw.set_ylim(0.0, trials.max() / 0.6)
+                tw.set_ylabel("episodes reaching step k [-]", color="0.4")
+                tw.tick_params(axis="y", colors="0.4")
+                tw.grid(False)
+                leg_ax = tw
+                handles.append(Line2D([], [], color="0.5", lw=1.0, ls=(0, (1, 1)),
+                                      label="episodes reaching step k (right axis)"))
+            ax.set_title(f"{md.label} ({md.s['episodes']} episodes)")
+            ax.set_xlabel("time t = k·dt [s]")
+            ax.set_ylabel("violated steps / episodes reaching k [-]")
+            leg_ax.legend(handles=handles, loc="upper left", fontsize=7.5)
+            ax.tick_params(labelbottom=True)
+            _empty_note(ax, md)
+        fig.suptitle("Violated steps, by the status of the replan that led to them")
         return save_png(fig, path, DPI)
 
 

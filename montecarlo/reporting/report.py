@@ -27,7 +27,8 @@ Sections (`SECTIONS`; one row / panel per method in each), verdicts first:
    the prediction is calibrated; plus the empirical / predicted variance along and across the
    heading, and the violations of each static obstacle's margin the plans expected against those
    observed (`derived.predicted_risk`), also by the status of the replan that led to each step
-   (`derived.risk_by_replan`).
+   (`derived.risk_by_replan`; ``violations_by_replan.png``: the violated steps per step, stacked by
+   that status).
 8. Worst episodes (``worst_margins.png``): the episodes with the largest state margin (positive =
    violated, metres), and the Rerun viewer's picture of their recordings when the episode was
    recorded and a headless screenshot can be taken (`montecarlo.recording.viewer.screenshot`).
@@ -58,7 +59,8 @@ from .derived import calibration, predicted_risk, risk_by_replan, sequential_tra
 from .document import Doc
 from .fan import plot_fan
 from .paper import PAPER_TABLE_I
-from .plots import plot_calibration, plot_iterations, plot_nees, plot_solve, plot_violation, plot_worst
+from .plots import (plot_by_replan, plot_calibration, plot_iterations, plot_nees, plot_solve, plot_violation,
+                    plot_worst)
 from .sections import (SECTIONS, section_calibration, section_fan, section_iterations, section_nees,
                        section_params, section_sequential, section_solve, section_verdicts, section_worst,
                        summary_line)
@@ -77,6 +79,7 @@ PLOT_FILES = {
     "solve": "solve_time.png",
     "iterations": "iterations.png",
     "calibration": "calibration.png",
+    "by_replan": "violations_by_replan.png",
     "worst": "worst_margins.png",
 }
 #: The plots written only for an until-settled campaign.
@@ -141,6 +144,7 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     plot_solve(data, PAPER_TABLE_I.get(meta.get("scenario_name")), files["solve"])
     plot_iterations(data, files["iterations"])
     plot_calibration(data, cals, dt, p, files["calibration"])
+    plot_by_replan(data, p, dt, files["by_replan"])
     plot_worst(data, worst, dt, files["worst"])
     shots = _screenshots(run_dir, meta, data, worst, out_dir, screenshots, screenshot_timeout)
 

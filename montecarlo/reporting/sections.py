@@ -374,6 +374,7 @@ def section_calibration(doc, data, cals, p, rel, risks=None, names=(), by_replan
               "episodes the ratio varies far more than a Poisson count would.")
         doc.table(("method", "constraint", "violations observed", "expected by the plans", "observed / expected",
                    "step k", "rate at k: observed / expected"), rows)
+    doc.img(rel("by_replan"), "Violated steps per step, by the status of the replan that led to them")
     rows = []
     for md in data:
         by = (by_replan or {}).get(md.name, {})
