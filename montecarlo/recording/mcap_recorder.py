@@ -229,7 +229,7 @@ class McapRecorder(RecorderBase):
             "outer_iterations": int(rec.outer_iterations), "inner_iterations": int(rec.inner_iterations),
             "fallback": bool(rec.fallback), "nees": _finite_or_none(rec.nees), "collision": bool(rec.collision),
             "blocked_by": str(rec.blocked_by), "relaxation": _finite_or_none(rec.relaxation),
-            "start": str(getattr(rec, "start", ""))},
+            "start": str(rec.start)},
             t_ns, seq)
 
     def _step(self, rec):

@@ -14,7 +14,7 @@ from scipy.stats import norm
 from cilqg.geometry import signed_distances
 
 from ..results.sequential import confidence_band, pair_counts
-from ..results.stats import REPLAN_STATUSES, clopper_pearson
+from ..results.stats import clopper_pearson, statuses_seen
 
 __all__ = ["calibration", "predicted_risk", "risk_by_replan", "episode_extremes", "worst_episodes", "per_step_band",
            "sequential_track", "fan_selection", "solve_values", "cold_solves", "progress", "WORST_PER_METHOD"]
@@ -126,8 +126,7 @@ def risk_by_replan(a, obstacles):
     e, k, viol, prob = risk
     status = np.asarray(a["status"], dtype=object)[np.asarray(a["episodes_ok"], bool)][e, k]
     out = {}
-    seen = set(status.tolist())
-    for name in [n for n in REPLAN_STATUSES if n in seen] + sorted(seen - set(REPLAN_STATUSES)):
+    for name in statuses_seen(status.tolist()):
         mine = status == name
         out[name] = {"steps": int(mine.sum()), "observed": int(viol[mine].sum()),
                      "predicted": float(prob[mine].sum())}

@@ -15,7 +15,7 @@ The trajectory fan is `montecarlo.reporting.fan`.  matplotlib is imported inside
 import numpy as np
 from scipy.stats import chi2
 
-from ..results.stats import REPLAN_STATUSES, clopper_pearson, nees_band
+from ..results.stats import clopper_pearson, nees_band, statuses_seen
 from .derived import per_step_band, solve_values
 from .document import fmt_band, fmt_num
 from .style import RC, TARGET_COLOR, VIOLATION_COLOR, pyplot, save_png
@@ -121,9 +121,7 @@ def by_replan_per_step(md):
     sel = md.ok[:, None] & md.a["valid"]
     hit = sel & md.a["state_viol"].any(axis=2)
     status = md.a["status"]
-    seen = set(status[sel].tolist())
-    names = [s for s in REPLAN_STATUSES if s in seen] + sorted(seen - set(REPLAN_STATUSES))
-    return sel.sum(axis=0), {s: (hit & (status == s)).sum(axis=0) for s in names}
+    return sel.sum(axis=0), {s: (hit & (status == s)).sum(axis=0) for s in statuses_seen(status[sel].tolist())}
 
 
 def plot_by_replan(data, p, dt, path):

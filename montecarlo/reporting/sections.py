@@ -302,7 +302,7 @@ def section_iterations(doc, data, rel):
         stopped = md.a["blocked_by"][sel] != ""
         slack = md.a["relaxation"][sel][st == "recovered"]
         slack = slack[np.isfinite(slack)]
-        starts = start_mix(md.a["start"][sel], np.ones(int(sel.sum()), bool))
+        starts = start_mix(md.a["start"][sel])
         statuses.append([f"`{md.name}`"] + [f"{int(np.sum(st == v))} ({np.mean(st == v):.1%})" if st.size else "—"
                                             for v in names]
                         + [f"{int(stopped.sum())} ({stopped.mean():.1%})" if st.size else "—",

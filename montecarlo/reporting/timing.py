@@ -94,7 +94,7 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
 
     mean_ms = mean(ms[solved])
     return {"scenario": scenario.name, "method": method, "episodes": episodes, "replans": int(status.size),
-            "status": replan_mix(status), "starts": start_mix(start, np.ones(start.shape, bool)),
+            "status": replan_mix(status), "starts": start_mix(start),
             "warm_mean_ms": mean(ms[solved & (start == "warm")]), "mean_ms": mean_ms,
             "p95_ms": float(np.percentile(ms[solved], 95)) if solved.any() else None,
             "outer_iterations": mean(outer[solved]), "inner_iterations": mean(inner[solved]),

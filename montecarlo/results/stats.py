@@ -180,27 +180,37 @@ REPLAN_STATUSES = ("converged", "infeasible", "recovered", "max_iterations", "fa
 PLAN_STARTS = ("warm", "cold", "braking", "detour")
 
 
+def _mix(values, valid, known):
+    """``{name: share}`` of the non-empty ``values`` (where ``valid``, default all): every name of
+    ``known`` (0.0 when absent), then any other seen; ``None`` shares when there is none."""
+    values = np.asarray(values, dtype=object)
+    sel = values != "" if valid is None else np.asarray(valid, bool) & (values != "")
+    seen = values[sel]
+    names = list(known) + sorted(set(seen.tolist()) - set(known))
+    return {name: _fraction(int((seen == name).sum()), seen.size) for name in names}
+
+
 def replan_mix(status, valid=None):
     """Share of each planner status among the replans: ``{status: share}`` with every name of
     `REPLAN_STATUSES` (0.0 when absent) and any other status seen; ``None`` shares when there is no
     replan.  ``status``: an array of status strings (per episode and step), ``valid``: which of its
     entries are real steps (default: all non-empty ones)."""
-    status = np.asarray(status, dtype=object)
-    sel = status != "" if valid is None else np.asarray(valid, bool) & (status != "")
-    seen = status[sel]
-    names = list(REPLAN_STATUSES) + sorted(set(seen.tolist()) - set(REPLAN_STATUSES))
-    return {name: _fraction(int((seen == name).sum()), seen.size) for name in names}
+    return _mix(status, valid, REPLAN_STATUSES)
 
 
-def start_mix(start, valid):
+def start_mix(start, valid=None):
     """Share of each start among the replans that have a plan (`PLAN_STARTS`, then any other seen):
     where the plans applied come from; ``warm`` below 1 means the warm start was replaced by a cold
     one (its run ended infeasible, at ``max_iterations`` or before an obstacle).  None shares when
     no replan says (a fallback, or a store made before the column)."""
-    start = np.asarray(start, dtype=object)
-    seen = start[np.asarray(valid, bool) & (start != "")]
-    names = list(PLAN_STARTS) + sorted(set(seen.tolist()) - set(PLAN_STARTS))
-    return {name: _fraction(int((seen == name).sum()), seen.size) for name in names}
+    return _mix(start, valid, PLAN_STARTS)
+
+
+def statuses_seen(status):
+    """The distinct statuses among ``status`` (any iterable of strings), in `REPLAN_STATUSES` order,
+    then any other sorted."""
+    seen = set(status)
+    return [n for n in REPLAN_STATUSES if n in seen] + sorted(seen - set(REPLAN_STATUSES))
 
 
 def violations_by_replan(status, state_viol, valid):

@@ -133,7 +133,7 @@ def step_row(method, index, rec):
             _blob(rec.control), _blob(rec.applied), _blob(rec.state_margins), _blob(rec.control_margins),
             _blob(pm), _blob(pc), str(rec.status), _real(rec.solve_ms), int(rec.outer_iterations),
             int(rec.inner_iterations), int(bool(rec.collision)), _real(rec.nees), int(bool(rec.fallback)),
-            str(rec.blocked_by), _real(rec.relaxation), str(getattr(rec, "start", "")))
+            str(rec.blocked_by), _real(rec.relaxation), str(rec.start))
 
 
 def _stack(blobs, width):
