@@ -4,7 +4,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtri
 
 from .barrier import BARRIER, SOFT
 from .belief import COV_CLOSED, COV_NONE, COV_OPEN, COV_PRIOR, Belief, covariance_along
@@ -48,8 +48,10 @@ def get_method(name):
 
 @lru_cache(maxsize=64)
 def inverse_normal(p):
-    """``Phi^-1(p)`` (scipy's ``norm.ppf``), cached: a replanning loop asks for the same p every step."""
-    return float(norm.ppf(p))
+    """``Phi^-1(p)`` (scipy's ``ndtri``, which ``scipy.stats.norm.ppf`` calls), cached: a replanning loop
+    asks for the same p every step.  ``scipy.special`` rather than ``scipy.stats``: the latter takes a
+    second or more to import, in every command and every worker."""
+    return float(ndtri(p))
 
 
 @dataclass(frozen=True)

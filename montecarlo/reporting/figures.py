@@ -51,11 +51,10 @@ import json
 import os
 
 import numpy as np
-from scipy.stats import norm
 
 from cilqg.geometry import confidence_radius2, ellipse_points, oriented_box
 from cilqg.model import curvature
-from cilqg.problem import METHODS, closed_loop_covariance, plan_margins, solve
+from cilqg.problem import METHODS, closed_loop_covariance, inverse_normal, plan_margins, solve
 from scenarios.loader import load
 
 from ..files import atomic_write
@@ -116,7 +115,7 @@ def _ellipse_note(p):
     """The footnote of the figures with static obstacles: ellipse radius vs constraint tightening."""
     return (f"Ellipses: the p-region of the 2-D position belief, Mahalanobis radius √χ²₂⁻¹(p) = "
             f"{np.sqrt(confidence_radius2(p)):.2f}. Each obstacle constraint is tightened by Φ⁻¹(p) = "
-            f"{norm.ppf(p):.2f} standard deviations along its own gradient only, so the ellipse of a plan that "
+            f"{inverse_normal(p):.2f} standard deviations along its own gradient only, so the ellipse of a plan that "
             f"satisfies every chance constraint can still reach into the light red margin.")
 
 
