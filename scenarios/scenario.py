@@ -4,11 +4,31 @@ The loader (``scenarios.loader``) builds a validated `Scenario` from a TOML file
 turns it, with a belief and a time, into the planner's `cilqg.problem.Problem`.
 """
 from dataclasses import dataclass, field, replace
+from functools import cached_property
+from types import SimpleNamespace
 
 import numpy as np
 
+from cilqg.jit import njit
 from cilqg.problem import Problem, SolverSettings
 from cilqg.reference import Path
+
+
+@njit
+def _weights(h, q_lon, q_lat, q_speed, q_heading, terminal_scale, Q):
+    """`Scenario.weights` into ``Q (N+1, 4, 4)``, one kernel call (numpy's operations, in their order)."""
+    Q[:] = 0.0
+    for k in range(h.shape[0]):
+        ch, sh = np.cos(h[k]), np.sin(h[k])
+        Q[k, 0, 0] = q_lon * (ch * ch) + q_lat * (sh * sh)
+        Q[k, 1, 1] = q_lon * (sh * sh) + q_lat * (ch * ch)
+        Q[k, 0, 1] = Q[k, 1, 0] = (q_lon - q_lat) * ch * sh
+        Q[k, 2, 2] = q_speed
+        Q[k, 3, 3] = q_heading
+    last = h.shape[0] - 1
+    for a in range(4):
+        for b in range(4):
+            Q[last, a, b] *= terminal_scale
 
 
 @dataclass(frozen=True)
@@ -84,8 +104,7 @@ class Scenario:
     # ------------------------------------------------------------------ planner inputs
     def reference_states(self, s0):
         """Reference ``(N+1, 4)``: the path point ``ref_speed * k * dt`` ahead of arclength ``s0``."""
-        k = np.arange(self.horizon + 1)
-        pos, heading = self.reference.sample(s0 + self.ref_speed * self.dt * k)
+        pos, heading = self.reference.sample(s0 + self._fixed.ahead)
         ref = np.empty((self.horizon + 1, 4))
         ref[:, :2] = pos
         ref[:, 2] = self.ref_speed
@@ -95,15 +114,9 @@ class Scenario:
     def weights(self, ref):
         """``Q_k`` ``(N+1, 4, 4)``: ``q_lon``/``q_lat`` along/across the reference heading; ``Q_N`` scaled."""
         c = self.cost
-        h = ref[:, 3]
-        ch, sh = np.cos(h), np.sin(h)
-        Q = np.zeros((len(h), 4, 4))
-        Q[:, 0, 0] = c.q_lon * ch ** 2 + c.q_lat * sh ** 2
-        Q[:, 1, 1] = c.q_lon * sh ** 2 + c.q_lat * ch ** 2
-        Q[:, 0, 1] = Q[:, 1, 0] = (c.q_lon - c.q_lat) * ch * sh
-        Q[:, 2, 2] = c.q_speed
-        Q[:, 3, 3] = c.q_heading
-        Q[-1] *= c.terminal_scale
+        Q = np.empty((ref.shape[0], 4, 4))
+        _weights(np.ascontiguousarray(ref[:, 3], dtype=float), float(c.q_lon), float(c.q_lat), float(c.q_speed),
+                 float(c.q_heading), float(c.terminal_scale), Q)
         return Q
 
     def obstacle_prediction(self, t, offsets=None):
@@ -113,14 +126,31 @@ class Scenario:
         (``None``: the unconditional prediction from ``t = 0``, whose covariance has grown since).
         """
         M, N = len(self.moving_obstacles), self.horizon
-        mean, cov = np.zeros((M, N + 1, 2)), np.zeros((M, N + 1, 2, 2))
-        tau = self.dt * np.arange(N + 1)
+        mean = np.zeros((M, N + 1, 2))
+        tau = self._fixed.tau
         for j, ob in enumerate(self.moving_obstacles):
             pos, _ = ob.nominal(t + tau)
             mean[j] = pos if offsets is None else pos + offsets[j]
-            elapsed = tau + (t if offsets is None else 0.0)
-            cov[j] = ob.cov0[None] + elapsed[:, None, None] * ob.cov_rate[None]
+        if offsets is not None:  # the prediction from an observation: the same at every t
+            return mean, self._fixed.observed_cov.copy()
+        cov = np.zeros((M, N + 1, 2, 2))
+        for j, ob in enumerate(self.moving_obstacles):
+            cov[j] = ob.cov0[None] + (tau + t)[:, None, None] * ob.cov_rate[None]
         return mean, cov
+
+    @cached_property
+    def _fixed(self):
+        """What every `problem` of this scenario shares, computed once (a replanning loop builds one a step)."""
+        N = self.horizon
+        tau = self.dt * np.arange(N + 1)
+        observed_cov = np.zeros((len(self.moving_obstacles), N + 1, 2, 2))
+        for j, ob in enumerate(self.moving_obstacles):
+            observed_cov[j] = ob.cov0[None] + (tau + 0.0)[:, None, None] * ob.cov_rate[None]
+        return SimpleNamespace(
+            tau=tau, observed_cov=observed_cov, ahead=self.ref_speed * self.dt * np.arange(N + 1),
+            R=np.diag([self.cost.r_accel, self.cost.r_steer]), polygons=[o.vertices for o in self.obstacles],
+            poly_margin=np.array([o.margin for o in self.obstacles], dtype=float),
+            mov_margin=np.array([o.margin for o in self.moving_obstacles], dtype=float))
 
     def refined(self):
         """This scenario with the belief-coupled refinement of every plan on (``[solver] refine = true``)."""
@@ -131,15 +161,12 @@ class Scenario:
         mean = self.initial_mean if mean is None else np.asarray(mean, dtype=float)
         cov = self.initial_cov if cov is None else np.asarray(cov, dtype=float)
         ref = self.reference_states(self.reference.project(mean[:2]))
-        ref[:, 3] += 2 * np.pi * np.round((mean[3] - ref[0, 3]) / (2 * np.pi))  # same turn as the belief
+        ref[:, 3] += 2 * np.pi * round(float((mean[3] - ref[0, 3]) / (2 * np.pi)))  # same turn as the belief
         mov_mean, mov_cov = self.obstacle_prediction(t, offsets)
+        fixed = self._fixed
         return Problem(
-            x0=mean.copy(), cov0=cov.copy(), ref=ref, Q=self.weights(ref),
-            R=np.diag([self.cost.r_accel, self.cost.r_steer]), sigma_w=self.actuator_cov,
+            x0=mean.copy(), cov0=cov.copy(), ref=ref, Q=self.weights(ref), R=fixed.R.copy(), sigma_w=self.actuator_cov,
             sigma_v=self.measurement_cov, accel_bounds=self.accel_bounds, curvature_bounds=self.curvature_bounds,
-            dt=self.dt, wheelbase=self.wheelbase, p=self.p,
-            polygons=[o.vertices for o in self.obstacles],
-            poly_margin=np.array([o.margin for o in self.obstacles], dtype=float),
-            mov_mean=mov_mean, mov_cov=mov_cov,
-            mov_margin=np.array([o.margin for o in self.moving_obstacles], dtype=float),
+            dt=self.dt, wheelbase=self.wheelbase, p=self.p, polygons=list(fixed.polygons),
+            poly_margin=fixed.poly_margin.copy(), mov_mean=mov_mean, mov_cov=mov_cov, mov_margin=fixed.mov_margin.copy(),
             meas_floor=self.measurement_floor, settings=self.solver)

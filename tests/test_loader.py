@@ -140,6 +140,47 @@ def test_builtin_loads_and_builds_a_problem(name):
     assert pr.mov_mean.shape == (len(sc.moving_obstacles), sc.horizon + 1, 2)
 
 
+
+@pytest.mark.parametrize("name", ["curved-static", "dynamic", "two-static"])
+def test_problem_is_its_definition_and_shares_no_array(name):
+    """`Scenario.problem` (kernels and arrays computed once per scenario) against its definition in numpy:
+    the reference ``ref_speed k dt`` ahead along the path, turned as the belief, the weights along and
+    across it, the obstacles' prediction given an observation and without one."""
+    sc = load(name)
+    rng = np.random.default_rng(3)
+    mean = sc.initial_mean + np.array([12.0, 0.4, -1.0, 2 * np.pi + 0.1])   # a belief one turn further round
+    t, offsets = 2.4, rng.normal(size=(len(sc.moving_obstacles), 2))
+    pr = sc.problem(mean, sc.initial_cov, t, offsets)
+    k = np.arange(sc.horizon + 1)
+    pos, h = sc.reference.sample(sc.reference.project(mean[:2]) + sc.ref_speed * sc.dt * k)
+    h = h + 2 * np.pi * np.round((mean[3] - h[0]) / (2 * np.pi))
+    assert np.array_equal(pr.ref[:, :2], pos) and np.array_equal(pr.ref[:, 3], h) and np.all(pr.ref[:, 2] == sc.ref_speed)
+    c = sc.cost
+    ch, sh = np.cos(h), np.sin(h)
+    Q = np.zeros((len(h), 4, 4))
+    Q[:, 0, 0] = c.q_lon * ch ** 2 + c.q_lat * sh ** 2
+    Q[:, 1, 1] = c.q_lon * sh ** 2 + c.q_lat * ch ** 2
+    Q[:, 0, 1] = Q[:, 1, 0] = (c.q_lon - c.q_lat) * ch * sh
+    Q[:, 2, 2], Q[:, 3, 3] = c.q_speed, c.q_heading
+    Q[-1] *= c.terminal_scale
+    assert np.array_equal(pr.Q, Q)
+    assert np.array_equal(pr.R, np.diag([c.r_accel, c.r_steer]))
+    tau = sc.dt * k
+    for j, ob in enumerate(sc.moving_obstacles):
+        assert np.array_equal(pr.mov_mean[j], ob.nominal(t + tau)[0] + offsets[j])
+        assert np.array_equal(pr.mov_cov[j], ob.cov0 + tau[:, None, None] * ob.cov_rate)
+        unconditional = sc.problem(mean, sc.initial_cov, t, None)
+        assert np.array_equal(unconditional.mov_cov[j], ob.cov0 + (tau + t)[:, None, None] * ob.cov_rate)
+    # a problem's arrays are its own: writing into one leaves the next problem of the scenario as it was
+    for a in (pr.R, pr.poly_margin, pr.mov_margin, pr.mov_cov):
+        a[...] = -1.0
+    pr.polygons.clear()
+    again = sc.problem(mean, sc.initial_cov, t, offsets)
+    assert np.array_equal(again.R, np.diag([c.r_accel, c.r_steer])) and len(again.polygons) == len(sc.obstacles)
+    assert np.array_equal(again.poly_margin, [o.margin for o in sc.obstacles])
+    assert np.array_equal(again.mov_margin, [o.margin for o in sc.moving_obstacles])
+    assert np.all(again.mov_cov > -1.0) if again.mov_cov.size else True
+
 def test_builtin_values():
     """The loader carries each built-in file's numbers into the Scenario (read independently with tomllib)."""
     import tomllib
