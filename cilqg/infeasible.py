@@ -147,8 +147,9 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     ``(0, 2)`` array; ``U1`` is taken when its plan is strictly feasible or less violating than ``U0``'s.
 
     Algorithm 1 asks for a feasible initial control sequence, which closed-loop replanning cannot
-    promise.  (1) From an infeasible start the relaxed barrier pulls the plan inside.  (2) If the
-    result is still infeasible, Algorithm 1 runs again from zero controls (a cold start) and then,
+    promise.  (1) From an infeasible start the relaxed barrier pulls the plan inside (with
+    ``settings.cold_first``, only if the cold run from zero controls, made first, ends infeasible).
+    (2) If the result is still infeasible, Algorithm 1 runs again from zero controls (a cold start) and then,
     if need be, from a braking sequence that starts less violating; the least violating plan is
     returned with the iterations of every run.  (3) With ``settings.recover`` that plan is recovered
     within the least relaxation (`recover`), and ``relax`` (``(N+1, nc)``, zeros otherwise) receives
@@ -175,12 +176,23 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
                 U0 = U1
             else:
                 X[:], Sigma[:], start = Xs, Ss, shifted
+    pre_outer, pre_inner = 0, 0  # notes N25, `cold_first`: the cold run from zero controls before phase I
+    if settings.cold_first == 1 and start.evaluated and start.cmax >= 0.0 and settings.penalty == BARRIER:
+        Uz, Xz, Sz = np.zeros_like(U), np.empty_like(X), np.empty_like(Sigma)
+        first = cold_run(ZERO, x0, Uz, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xz, Uz, Sz, timer, relax,
+                         runs, fresh_start(N, nc, u_lo, u_hi))
+        if first.max_constraint < 0.0:
+            X[:], U[:], Sigma[:] = Xz, Uz, Sz
+            source[0] = ZERO
+            return first
+        pre_outer, pre_inner = first.outer_iterations, first.inner_iterations
     if is_cold_zero_start(U0, U1, settings):
         result = cold_run(ZERO, x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
                           relax, runs, start)
     else:
         result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
                                  relax, start)
+    result = with_iterations(result, result.outer_iterations + pre_outer, result.inner_iterations + pre_inner)
     if settings.penalty != BARRIER:
         return result
     if result.status == STATUS_INFEASIBLE and settings.t_strong < settings.t0 and result.barrier_t < settings.t0:

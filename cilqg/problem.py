@@ -70,6 +70,7 @@ class SolverSettings:
     speed_sensitivity: bool = True  # the tightening's first-order change with speed enters the inner loop
     refine: bool = False       # refine Algorithm 1's plan on the belief-coupled problem (cilqg.refine, notes N31)
     strong_phase1: bool = False  # an infeasible warm start's phase I drops t to t0/mu where t0 makes no headway (N25)
+    cold_first: bool = False   # an infeasible warm start: the cold run from zero controls first, phase I only if it fails
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12
@@ -232,7 +233,8 @@ def _settings(s, dt, wheelbase, z, meas_floor, method, warm):
         tol_x=float(s.tol_x), rho0=float(s.rho0), rho_max=float(s.rho_max), meas_floor=meas_floor,
         backoff=float(s.backoff) if tighten else 0.0, speed_sensitivity=1.0 if s.speed_sensitivity else 0.0,
         max_outer=int(s.max_outer), max_inner=int(s.max_inner), max_line_search=int(s.max_line_search),
-        cov_mode=int(method.covariance), penalty=int(method.penalty), recover=int(method.recover))
+        cov_mode=int(method.covariance), penalty=int(method.penalty), recover=int(method.recover),
+        cold_first=int(warm and s.cold_first))
 
 
 def kernel_belief(problem):

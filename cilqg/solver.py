@@ -49,6 +49,7 @@ class Settings(NamedTuple):
     cov_mode: int             # belief.COV_CLOSED, COV_OPEN, COV_NONE or COV_PRIOR
     penalty: int              # barrier.BARRIER or SOFT
     recover: int              # 1: an infeasible plan is recovered within its least relaxation (`recover`, N30)
+    cold_first: int           # 1: from an infeasible warm start, the cold run from zero controls first
 
 
 class Result(NamedTuple):
@@ -151,7 +152,8 @@ def cold_start(settings):
                     t_max=s.t_max, delta=s.delta, weight=s.weight, tol_inner=s.tol_inner, tol_x=s.tol_x, rho0=s.rho0,
                     rho_max=s.rho_max, meas_floor=s.meas_floor, backoff=s.backoff,
                     speed_sensitivity=s.speed_sensitivity, max_outer=s.max_outer, max_inner=s.max_inner,
-                    max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty, recover=s.recover)
+                    max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty, recover=s.recover,
+                    cold_first=0)
 
 
 @njit

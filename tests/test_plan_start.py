@@ -94,3 +94,43 @@ def test_a_replan_says_whether_its_plan_comes_from_the_warm_start_or_a_cold_one(
             continue
         seen[plan.start] += 1
     assert seen["warm"] >= 3 and seen["cold"] >= 3, seen
+
+
+def test_cold_first_takes_the_cold_solve_or_else_solves_as_before():
+    """``SolverSettings.cold_first``: from a warm start infeasible for the new belief, the cold run from
+    zero controls comes first.  Where it ends strictly feasible its plan is taken, bit for bit the cold
+    solve's, with fewer iterations than phase I from the warm start and then that run; where it does not,
+    the plan is the default's, bit for bit, with the same iterations (the default makes that cold run
+    later) or, where phase I from the warm start then succeeds, with the cold run's too."""
+    from dataclasses import replace
+    from cilqg.problem import get_method, control_bounds, kernel_belief, kernel_settings
+    from cilqg.guess import track
+    from cilqg.solver import evaluate_start
+    from cilqg.timing import timer
+    calls = _replans("two-static", "cilqg-cl", 1)
+    seen = {"cold taken": 0, "as before": 0}
+    m = get_method("cilqg-cl")
+    for problem, U0, X0, plan in calls[1:]:
+        N = problem.horizon
+        u_lo, u_hi = control_bounds(problem, m)
+        x0 = np.ascontiguousarray(problem.x0, float)
+        U1 = track(x0, np.ascontiguousarray(X0, float), np.ascontiguousarray(U0, float), u_lo, u_hi, problem.dt,
+                   problem.wheelbase, np.empty((N + 1, 4)), np.empty((N, 2)))[1]
+        cmax = [evaluate_start(x0, np.ascontiguousarray(U, float), kernel_belief(problem), problem.obstacle_arrays(),
+                               u_lo, u_hi, kernel_settings(problem, m, warm=True), np.empty((N + 1, 4)),
+                               np.empty((N + 1, 4, 4)), timer(False)).cmax for U in (U1, U0)]
+        if min(cmax) < 0.0:
+            continue                                              # a feasible warm start: the setting does nothing
+        first = replace(problem, settings=replace(problem.settings, cold_first=True))
+        quick = solve(first, "cilqg-cl", warm_start=U0, warm_states=X0)
+        cold = solve(problem, "cilqg-cl")
+        if cold.max_constraint < 0.0 and cold.start == "cold":    # the cold run ends strictly feasible
+            assert quick.start == "cold" and np.array_equal(quick.controls, cold.controls)
+            assert quick.status == cold.status and quick.inner_iterations < plan.inner_iterations + cold.inner_iterations
+            seen["cold taken"] += 1
+        elif cold.start == "cold":
+            assert np.array_equal(quick.controls, plan.controls) and (quick.status, quick.start) == (plan.status, plan.start)
+            counts, before = (quick.outer_iterations, quick.inner_iterations), (plan.outer_iterations, plan.inner_iterations)
+            assert counts == before if plan.start != "warm" else counts >= before   # more if the default made no cold run
+            seen["as before"] += 1
+    assert seen["cold taken"] >= 3 and seen["as before"] >= 1, seen
