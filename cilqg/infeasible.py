@@ -181,16 +181,16 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     pre_outer, pre_inner = 0, 0  # notes N25, `cold_first`: the cold run from zero controls before phase I
     if settings.cold_first == 1 and start.evaluated and start.cmax >= 0.0 and settings.penalty == BARRIER:
         Uz, Xz, Sz = np.zeros_like(U), np.empty_like(X), np.empty_like(Sigma)
-        first = cold_run(np.int64(ZERO), x0, Uz, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xz, Uz, Sz, timer, relax,
-                         runs, fresh_start(N, nc, u_lo, u_hi))
+        first = cold_run(np.int64(ZERO), x0, Uz, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xz, Uz, Sz,
+                         timer, relax, runs, fresh_start(N, nc, u_lo, u_hi))
         if first.max_constraint < 0.0:
             X[:], U[:], Sigma[:] = Xz, Uz, Sz
             source[0] = ZERO
             return first
         pre_outer, pre_inner = first.outer_iterations, first.inner_iterations
     if is_cold_zero_start(U0, U1, settings):
-        result = cold_run(np.int64(ZERO), x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
-                          relax, runs, start)
+        result = cold_run(np.int64(ZERO), x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma,
+                          timer, relax, runs, start)
     else:
         result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,
                                  relax, start)

@@ -70,7 +70,7 @@ class SolverSettings:
     speed_sensitivity: bool = True  # the tightening's first-order change with speed enters the inner loop
     refine: bool = False       # refine Algorithm 1's plan on the belief-coupled problem (cilqg.refine, notes N31)
     strong_phase1: bool = False  # an infeasible warm start's phase I drops t to t0/mu where t0 makes no headway (N25)
-    cold_first: bool = False   # an infeasible warm start: the cold run from zero controls first, phase I only if it fails
+    cold_first: bool = False   # an infeasible warm start: the cold run from zero controls first, phase I if it fails
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12

@@ -125,29 +125,29 @@ class Scenario:
         ``offsets (M, 2)``: the observed deviation of each obstacle from its mean path at time ``t``
         (``None``: the unconditional prediction from ``t = 0``, whose covariance has grown since).
         """
-        M, N = len(self.moving_obstacles), self.horizon
-        mean = np.zeros((M, N + 1, 2))
+        mean = np.zeros((len(self.moving_obstacles), self.horizon + 1, 2))
         tau = self._fixed.tau
         for j, ob in enumerate(self.moving_obstacles):
             pos, _ = ob.nominal(t + tau)
             mean[j] = pos if offsets is None else pos + offsets[j]
         if offsets is not None:  # the prediction from an observation: the same at every t
             return mean, self._fixed.observed_cov.copy()
-        cov = np.zeros((M, N + 1, 2, 2))
+        return mean, self._predicted_cov(tau + t)
+
+    def _predicted_cov(self, elapsed):
+        """Covariances ``(M, N+1, 2, 2)`` of the moving obstacles ``elapsed`` seconds into their prediction."""
+        cov = np.zeros((len(self.moving_obstacles), self.horizon + 1, 2, 2))
         for j, ob in enumerate(self.moving_obstacles):
-            cov[j] = ob.cov0[None] + (tau + t)[:, None, None] * ob.cov_rate[None]
-        return mean, cov
+            cov[j] = ob.cov0[None] + elapsed[:, None, None] * ob.cov_rate[None]
+        return cov
 
     @cached_property
     def _fixed(self):
         """What every `problem` of this scenario shares, computed once (a replanning loop builds one a step)."""
         N = self.horizon
         tau = self.dt * np.arange(N + 1)
-        observed_cov = np.zeros((len(self.moving_obstacles), N + 1, 2, 2))
-        for j, ob in enumerate(self.moving_obstacles):
-            observed_cov[j] = ob.cov0[None] + (tau + 0.0)[:, None, None] * ob.cov_rate[None]
         return SimpleNamespace(
-            tau=tau, observed_cov=observed_cov, ahead=self.ref_speed * self.dt * np.arange(N + 1),
+            tau=tau, observed_cov=self._predicted_cov(tau + 0.0), ahead=self.ref_speed * self.dt * np.arange(N + 1),
             R=np.diag([self.cost.r_accel, self.cost.r_steer]), polygons=[o.vertices for o in self.obstacles],
             poly_margin=np.array([o.margin for o in self.obstacles], dtype=float),
             mov_margin=np.array([o.margin for o in self.moving_obstacles], dtype=float))
@@ -168,5 +168,5 @@ class Scenario:
             x0=mean.copy(), cov0=cov.copy(), ref=ref, Q=self.weights(ref), R=fixed.R.copy(), sigma_w=self.actuator_cov,
             sigma_v=self.measurement_cov, accel_bounds=self.accel_bounds, curvature_bounds=self.curvature_bounds,
             dt=self.dt, wheelbase=self.wheelbase, p=self.p, polygons=list(fixed.polygons),
-            poly_margin=fixed.poly_margin.copy(), mov_mean=mov_mean, mov_cov=mov_cov, mov_margin=fixed.mov_margin.copy(),
-            meas_floor=self.measurement_floor, settings=self.solver)
+            poly_margin=fixed.poly_margin.copy(), mov_mean=mov_mean, mov_cov=mov_cov,
+            mov_margin=fixed.mov_margin.copy(), meas_floor=self.measurement_floor, settings=self.solver)

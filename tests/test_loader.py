@@ -154,7 +154,8 @@ def test_problem_is_its_definition_and_shares_no_array(name):
     k = np.arange(sc.horizon + 1)
     pos, h = sc.reference.sample(sc.reference.project(mean[:2]) + sc.ref_speed * sc.dt * k)
     h = h + 2 * np.pi * np.round((mean[3] - h[0]) / (2 * np.pi))
-    assert np.array_equal(pr.ref[:, :2], pos) and np.array_equal(pr.ref[:, 3], h) and np.all(pr.ref[:, 2] == sc.ref_speed)
+    assert np.array_equal(pr.ref[:, :2], pos) and np.array_equal(pr.ref[:, 3], h)
+    assert np.all(pr.ref[:, 2] == sc.ref_speed)
     c = sc.cost
     ch, sh = np.cos(h), np.sin(h)
     Q = np.zeros((len(h), 4, 4))

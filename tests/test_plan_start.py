@@ -96,6 +96,10 @@ def test_a_replan_says_whether_its_plan_comes_from_the_warm_start_or_a_cold_one(
     assert seen["warm"] >= 3 and seen["cold"] >= 3, seen
 
 
+def _counts(plan):
+    return plan.outer_iterations, plan.inner_iterations
+
+
 def test_cold_first_takes_the_cold_solve_or_else_solves_as_before():
     """``SolverSettings.cold_first``: from a warm start infeasible for the new belief, the cold run from
     zero controls comes first.  Where it ends strictly feasible its plan is taken, bit for bit the cold
@@ -126,11 +130,16 @@ def test_cold_first_takes_the_cold_solve_or_else_solves_as_before():
         cold = solve(problem, "cilqg-cl")
         if cold.max_constraint < 0.0 and cold.start == "cold":    # the cold run ends strictly feasible
             assert quick.start == "cold" and np.array_equal(quick.controls, cold.controls)
-            assert quick.status == cold.status and quick.inner_iterations < plan.inner_iterations + cold.inner_iterations
+            assert quick.status == cold.status and _counts(quick) == _counts(cold)   # that run alone
+            if plan.start == "cold":                                  # the default made phase I, then that run
+                assert _counts(plan) > _counts(quick)
             seen["cold taken"] += 1
         elif cold.start == "cold":
-            assert np.array_equal(quick.controls, plan.controls) and (quick.status, quick.start) == (plan.status, plan.start)
-            counts, before = (quick.outer_iterations, quick.inner_iterations), (plan.outer_iterations, plan.inner_iterations)
-            assert counts == before if plan.start != "warm" else counts >= before   # more if the default made no cold run
+            assert np.array_equal(quick.controls, plan.controls)
+            assert (quick.status, quick.start) == (plan.status, plan.start)
+            if plan.start == "warm":                                  # the default may have made no cold run
+                assert _counts(quick) >= _counts(plan)
+            else:
+                assert _counts(quick) == _counts(plan)
             seen["as before"] += 1
     assert seen["cold taken"] >= 3 and seen["as before"] >= 1, seen
