@@ -176,11 +176,11 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
                 U0 = U1
             else:
                 X[:], Sigma[:], start = Xs, Ss, shifted
-    # (``np.int64(ZERO)``: the run's index typed as the retries' below, so `cold_run` compiles once, not
-    # also for the literal 0: some 7 s less of a fresh clone's first compile)
     pre_outer, pre_inner = 0, 0  # notes N25, `cold_first`: the cold run from zero controls before phase I
     if settings.cold_first == 1 and start.evaluated and start.cmax >= 0.0 and settings.penalty == BARRIER:
         Uz, Xz, Sz = np.zeros_like(U), np.empty_like(X), np.empty_like(Sigma)
+        # ``np.int64(ZERO)`` here and below: the run's index typed as the retries', so `cold_run` compiles
+        # once, not also for the literal 0 (some 7 s less of a fresh clone's first compile)
         first = cold_run(np.int64(ZERO), x0, Uz, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xz, Uz, Sz,
                          timer, relax, runs, fresh_start(N, nc, u_lo, u_hi))
         if first.max_constraint < 0.0:

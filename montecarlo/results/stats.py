@@ -9,6 +9,8 @@ with ``None`` for undefined values, never NaN.
 import numpy as np
 from scipy.stats import beta, chi2
 
+from cilqg.problem import PLAN_STARTS  # where a replan's plan comes from; "" in a fallback, not counted
+
 _SIDES = ("two", "upper", "lower")
 _MAX_SETTLE = 10**9
 
@@ -176,8 +178,6 @@ def _solve_stats(solve_ms, valid):
 
 #: The replan statuses every status mix names (`replan_mix`), besides any other the planner reported.
 REPLAN_STATUSES = ("converged", "infeasible", "recovered", "max_iterations", "fallback")
-#: Where a replan's plan comes from (`cilqg.problem.PLAN_STARTS`; ``""`` in a fallback, not counted).
-PLAN_STARTS = ("warm", "cold", "braking", "detour")
 
 
 def _mix(values, valid, known):

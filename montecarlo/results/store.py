@@ -86,6 +86,9 @@ _STEP_COLS = ("method", "idx", "k", "t", "true_state", "estimate", "cov", "contr
               "inner_iterations", "collision", "nees", "fallback", "blocked_by", "relaxation", "start")
 # step columns added after the first stores were written: (name, SQL type), migrated on a writable open
 _ADDED_STEP_COLUMNS = (("blocked_by", "TEXT"), ("relaxation", "REAL"), ("start", "TEXT"))
+# the step columns `Store.arrays` reads, in its order, before the added ones
+_ARRAY_COLS = ("idx", "k", "t", "true_state", "state_margins", "control_margins", "pred_mean", "pred_cov", "status",
+               "solve_ms", "outer_iterations", "inner_iterations", "collision", "nees", "control")
 _NAN2 = np.full(2, np.nan)
 _NAN22 = np.full((2, 2), np.nan)
 
@@ -351,12 +354,9 @@ class Store:
         eps = self._db.execute("SELECT idx, status FROM episodes WHERE method = ? ORDER BY idx", (m,)).fetchall()
         index = np.array([r[0] for r in eps], dtype=int)
         ok = np.array([r[1] == EPISODE_OK for r in eps], dtype=bool)
-        rows = self._db.execute(
-            "SELECT idx, k, t, true_state, state_margins, control_margins, pred_mean, pred_cov, status, solve_ms, "
-            "outer_iterations, inner_iterations, collision, nees, control, "
-            + ", ".join(name if name in present else "NULL" for name, _ in _ADDED_STEP_COLUMNS)
-            + " FROM steps WHERE method = ? ORDER BY idx, k",
-            (m,)).fetchall()
+        selected = list(_ARRAY_COLS) + [name if name in present else "NULL" for name, _ in _ADDED_STEP_COLUMNS]
+        rows = self._db.execute(f"SELECT {', '.join(selected)} FROM steps WHERE method = ? ORDER BY idx, k",
+                                (m,)).fetchall()
         if rows:
             C = len(rows[0][4]) // 8
         else:
@@ -364,7 +364,7 @@ class Store:
             C = len(meta.get("state_names") or [])
         E = len(index)
         K = (max(r[1] for r in rows) + 1) if rows else 1
-        col = list(zip(*rows)) if rows else [()] * 18
+        col = list(zip(*rows)) if rows else [()] * len(selected)
         e = np.searchsorted(index, np.array(col[0], dtype=int))
         k = np.array(col[1], dtype=int)
 
