@@ -71,7 +71,7 @@ def is_cold_zero_start(U0, U1, settings):
     return True
 
 
-@njit
+@njit(inline='always')
 def cold_run(which, x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs,
              start):
     """Algorithm 1 from the cold start ``Ub`` (``which``: ``ZERO`` or ``BRAKING``) on the cold schedule,
@@ -93,7 +93,7 @@ def cold_run(which, x0, Ub, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     return r
 
 
-@njit
+@njit(inline='always')
 def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, result, relax):
     """Notes N30.  Recover the least violating plan ``(X, U)`` of an infeasible ``result``: relax each
     tightened state constraint it violates by that violation, and solve within the relaxation.
@@ -139,7 +139,7 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
                   final_backoff=r.final_backoff)
 
 
-@njit
+@njit(inline='always')
 def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer, relax, runs, source):
     """Algorithm 1 from the warm start, with the documented way out of an infeasible start (notes N19-N20, N30).
 
@@ -179,9 +179,7 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     pre_outer, pre_inner = 0, 0  # notes N25, `cold_first`: the cold run from zero controls before phase I
     if settings.cold_first == 1 and start.evaluated and start.cmax >= 0.0 and settings.penalty == BARRIER:
         Uz, Xz, Sz = np.zeros_like(U), np.empty_like(X), np.empty_like(Sigma)
-        # ``np.int64(ZERO)`` here and below: the run's index typed as the retries', so `cold_run` compiles
-        # once, not also for the literal 0 (some 7 s less of a fresh clone's first compile)
-        first = cold_run(np.int64(ZERO), x0, Uz, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xz, Uz, Sz,
+        first = cold_run(ZERO, x0, Uz, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, Xz, Uz, Sz,
                          timer, relax, runs, fresh_start(N, nc, u_lo, u_hi))
         if first.max_constraint < 0.0:
             X[:], U[:], Sigma[:] = Xz, Uz, Sz
@@ -189,7 +187,7 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
             return first
         pre_outer, pre_inner = first.outer_iterations, first.inner_iterations
     if is_cold_zero_start(U0, U1, settings):
-        result = cold_run(np.int64(ZERO), x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma,
+        result = cold_run(ZERO, x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma,
                           timer, relax, runs, start)
     else:
         result = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigma, timer,

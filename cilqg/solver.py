@@ -119,13 +119,13 @@ def workspace(N, nc):
                      relax=np.zeros((N + 1, nc)))
 
 
-@njit
+@njit(inline='always')
 def fresh_start(N, nc, u_lo, u_hi):
     """A `Start` that Algorithm 1 rolls out and evaluates itself (line 1)."""
     return Start(False, np.inf, constraints(N, nc, u_lo, u_hi), workspace(N, nc))
 
 
-@njit
+@njit(inline='always')
 def evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, X, Sigma, timer):
     """The control sequence ``Ub`` rolled out into ``X`` and through Algorithms 2 and 3 (``Sigma``),
     unrelaxed: how infeasible a start it is, and a `Start` Algorithm 1 resumes from without
@@ -156,7 +156,7 @@ def cold_start(settings):
                     cold_first=0)
 
 
-@njit
+@njit(inline='always')
 def ilqr_inner_loop(x0, X, U, ref, Qk, Rm, cons, feasible, settings, t, rho, work, timer):
     """Inner loop of Algorithm 1: iLQR on the barrier-augmented cost with fixed constraints ``cons``;
     ``feasible``: the plan ``(X, U)`` it starts from is strictly feasible for them.
@@ -227,7 +227,7 @@ def linearize_chance_constraints(X, Sigma, obstacles, settings, cons, work):
             gamma[k, i] -= relax[k, i]
 
 
-@njit
+@njit(inline='always')
 def belief_and_constraints(X, U, belief, obstacles, settings, Sigma, cons, work, timer):
     """Algorithm 2 then Algorithm 3 along the nominal; returns its largest tightened constraint value."""
     t_lap = tic(timer)
@@ -249,7 +249,7 @@ def max_change(X, Xprev):
     return moved
 
 
-@njit
+@njit(inline='always')
 def back_off(x0, X, U, belief, obstacles, settings, Sigma, cons, work, timer):
     """Notes N18.  The new plan outgrew its own belief: blend its controls with the last feasible plan's
     ``(work.Xprev, work.Uprev)``, ``U = U_prev + beta (U_new - U_prev)`` for ``beta = 1/2, 1/4, ...``,

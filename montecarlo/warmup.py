@@ -1,7 +1,7 @@
 """Load the planner's compiled kernels once per process, untimed.
 
 The first solve in a process loads the numba kernels from the on-disk cache (or, with no cache
-yet, compiles them: about half a minute).  That time belongs to no measurement: campaigns, the
+yet, compiles them: one and a half to two minutes here, README).  That time belongs to no measurement: campaigns, the
 bench, the profile, ``cilqg plan`` and the figures call `warm_up` before they time anything.
 """
 import time
