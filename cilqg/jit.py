@@ -15,8 +15,8 @@ again, so each level of calls re-optimizes the tree below it.  The thin levels o
 call tree (`infeasible.plan`, `cold_run`, `recover`; `solver.evaluate_start`, `back_off`,
 `belief_and_constraints`, `ilqr_inner_loop`, `fresh_start`) are therefore ``inline='always'``:
 numba inlines them into their callers, and a fresh clone's first solve compiles in about a fifth
-less time, with the same plans, bit for bit, and no slower.  The 4x4 blocks of Algorithm 2
-(`belief`) stay inlined as they are: as calls the solves ran some 8 % slower.
+less time, with the same plans, bit for bit, and no slower (README, "Speed").  The 4x4 blocks of
+Algorithm 2 (`belief`) stay inlined: compiled as calls, they made the solves 5-10 % slower.
 """
 from functools import partial
 
