@@ -244,13 +244,22 @@ def kernel_belief(problem):
 
 
 def control_bounds(problem, method):
-    """Tightened ``(u_lo, u_hi)`` of the method (ControlChanceConstraint, notes N11)."""
-    z = problem.z if method.tighten else 0.0
-    return control_chance_constraint(problem.accel_bounds, problem.curvature_bounds, problem.sigma_w, z,
-                                     problem.wheelbase)
+    """Tightened ``(u_lo, u_hi)`` of the method (ControlChanceConstraint, notes N11), new arrays."""
+    a, k, w = problem.accel_bounds, problem.curvature_bounds, problem.sigma_w
+    lo, hi = _control_bounds(float(a[0]), float(a[1]), float(k[0]), float(k[1]), float(w[0, 0]), float(w[1, 1]),
+                             problem.z if method.tighten else 0.0, float(problem.wheelbase))
+    return lo.copy(), hi.copy()
+
+
+@lru_cache(maxsize=64)
+def _control_bounds(a_min, a_max, k_min, k_max, var_a, var_k, z, wheelbase):
+    """`control_bounds` by value (a replanning loop asks for the same ones at every step); only the
+    diagonal of ``Sigma_w`` enters."""
+    return control_chance_constraint((a_min, a_max), (k_min, k_max), np.diag([var_a, var_k]), z, wheelbase)
 
 
 _NO_START = np.zeros((0, NU))  # `infeasible.plan` without a second warm start
+_TIMER_OFF = phase_timer(False)  # the kernels neither read nor write a timer that is off: one for every solve
 
 #: Where a plan comes from (`Plan.start`): the warm start (the previous plan shifted, or followed from
 #: the new mean), zero controls, the braking sequence (notes N20), or a detour (N26).
@@ -290,7 +299,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     m = get_method(method) if isinstance(method, str) else method
     N = problem.horizon
     u_lo, u_hi = control_bounds(problem, m)
-    timer = phase_timer(profile)
+    timer = phase_timer(True) if profile else _TIMER_OFF
     t0 = time.perf_counter()
     x0 = np.ascontiguousarray(problem.x0, float)
     warm = warm_start is not None
