@@ -100,3 +100,19 @@ def test_an_error_inside_an_episode_is_its_status(monkeypatch):
     monkeypatch.setattr(sim, "sense", broken)
     r = run_episode(sc, "cilqg", 0, 1)
     assert r.status == "error" and "sensor on fire" in r.error and "Traceback" in r.error
+
+
+def test_nees_is_its_definition_with_the_heading_wrapped():
+    """`nees` against ``e^T P^-1 e`` in numpy, the heading error wrapped by ``angle(exp(i e))``: random
+    beliefs, heading errors of several turns, covariances from near-singular to large."""
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        L = rng.standard_normal((4, 4)) * rng.uniform(0.01, 3.0, 4)
+        P = L @ L.T + 1e-6 * np.eye(4)
+        x, mean = rng.standard_normal(4) * 3.0, rng.standard_normal(4) * 3.0
+        x[3] += 2 * np.pi * rng.integers(-3, 4)
+        e = x - mean
+        e[3] = np.angle(np.exp(1j * e[3]))
+        assert nees(x, mean, P) == pytest.approx(float(e @ np.linalg.solve(P, e)), rel=1e-12)
+    # a full turn of heading error is no error
+    assert nees([0, 0, 1, 2 * np.pi], [0, 0, 1, 0], np.eye(4)) == pytest.approx(0.0, abs=1e-24)

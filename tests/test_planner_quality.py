@@ -160,7 +160,7 @@ def test_the_tracked_warm_start_returns_onto_the_previous_plan():
     loop drift off the previous plan; followed in closed loop (`guess.track`) they come back onto it,
     and the replan from that start converges."""
     from cilqg.guess import track
-    from cilqg.model import rollout
+    from cilqg.model import rollout, step
     from cilqg.problem import control_bounds, get_method, shift, shift_states
     problem = load("two-static").problem()
     first = solve(problem, "cilqg")
@@ -176,6 +176,10 @@ def test_the_tracked_warm_start_returns_onto_the_previous_plan():
     off = lambda X: np.abs(X[N // 2:, 1] - target[N // 2:, 1]).max()  # lateral error, second half
     assert off(X_track) < 0.3 * off(X_open) and off(X_track) < 0.1
     assert np.all(U_track > u_lo) and np.all(U_track < u_hi)          # strictly inside the bounds
+    x = moved.copy()                       # its states are the model's zero-noise steps under its controls
+    for k in range(N):
+        x = step(x, U_track[k], dt=problem.dt, wheelbase=problem.wheelbase)
+        assert np.array_equal(X_track[k + 1], x)
     replan = solve(problem, "cilqg", warm_start=U0, warm_states=target)
     assert replan.status == "converged" and replan.barrier_t == problem.settings.t_max
 
