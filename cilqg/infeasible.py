@@ -55,8 +55,8 @@ START_GIVEN = -1  # `plan`'s ``source``: its plan comes from the start it was ha
 
 def cold_runs(N):
     """No cold run made yet, for a horizon of ``N`` steps."""
-    return ColdRuns(np.zeros(2, np.bool_), np.zeros((2, len(Result._fields))), np.zeros((2, N + 1, NX)),
-                    np.zeros((2, N, NU)), np.zeros((2, N + 1, NX, NX)))
+    return ColdRuns(np.zeros(2, np.bool_), np.empty((2, len(Result._fields))), np.empty((2, N + 1, NX)),
+                    np.empty((2, N, NU)), np.empty((2, N + 1, NX, NX)))  # read only once ``done``
 
 
 @njit

@@ -221,6 +221,13 @@ def kernel_settings(problem, method, warm=False):
 
 
 @lru_cache(maxsize=64)
+def _settings_by_start(s, dt, wheelbase, z, meas_floor, method, warm):
+    """`solve`'s kernel settings, ``{from a warm start?: Settings}``, for ``warm`` and the cold starts (one
+    look-up a solve)."""
+    return {w: _settings(s, dt, wheelbase, z, meas_floor, method, w) for w in {warm, False}}
+
+
+@lru_cache(maxsize=64)
 def _settings(s, dt, wheelbase, z, meas_floor, method, warm):
     """`kernel_settings` by value: a campaign's problems share a few (it is called for every solve)."""
     tighten = method.tighten
@@ -313,7 +320,8 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         starts = cold_starts(problem, m, u_lo, u_hi, detour)
     common = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
               np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
-    settings = {w: kernel_settings(problem, m, warm=w) for w in {warm, False}}
+    settings = _settings_by_start(problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z),
+                                  float(problem.meas_floor), m, warm)
     compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
     gates = obstacle_gates(problem)
     nc = n_state_constraints.py_func(common[4])  # the kernel's own count, without a call into numba
@@ -335,7 +343,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     if warm and (runs[0][1].status == _k.STATUS_MAX_ITER or runs[0][5] is not None):
         runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
     _, r, X, U, Sigma, blocked, relax, start = min(runs, key=lambda run: run[0])
-    relaxation = float(relax.max(initial=0.0))
+    relaxation = float(relax.max(initial=0.0)) if r.status == _k.STATUS_RECOVERED else 0.0  # else zeros
     relaxed_steps = int(np.flatnonzero(relax.max(axis=1) > 0.0)[-1]) if relaxation > 0.0 else 0
     outer = sum(run[1].outer_iterations for run in runs)
     inner = sum(run[1].inner_iterations for run in runs)
