@@ -39,7 +39,7 @@ def track(x0, Xr, Ur, u_lo, u_hi, dt, wheelbase, X, U):
     """Roll the model out from ``x0`` under the feedback law of the module docstring following the
     states ``Xr`` (N+1, 4) with feedforward controls ``Ur`` (N, 2); the controls into ``U``, the
     rollout into ``X``; returns ``(X, U)``.  The state is carried in scalars (no row views: a replan
-    follows its warm start in about half the time), each step `model.dynamics`'s ``f(x, u, 0)``."""
+    follows its warm start in some 40 % less time), each step `model.dynamics`'s ``f(x, u, 0)``."""
     px, py, v, th = x0[0], x0[1], x0[2], x0[3]
     X[0, 0], X[0, 1], X[0, 2], X[0, 3] = px, py, v, th
     for k in range(U.shape[0]):

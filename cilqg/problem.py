@@ -229,7 +229,7 @@ def _settings_by_start(s, dt, wheelbase, z, meas_floor, method, warm):
 
 @lru_cache(maxsize=64)
 def _settings(s, dt, wheelbase, z, meas_floor, method, warm):
-    """`kernel_settings` by value: a campaign's problems share a few (it is called for every solve)."""
+    """`kernel_settings` by value: a campaign's problems share a few (`solve` asks through `_settings_by_start`)."""
     tighten = method.tighten
     return _k.Settings(
         dt=dt, wheelbase=wheelbase, z=z if tighten else 0.0,

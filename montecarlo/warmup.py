@@ -1,8 +1,9 @@
 """Load the planner's compiled kernels once per process, untimed.
 
 The first solve in a process loads the numba kernels from the on-disk cache (or, with no cache
-yet, compiles them: one and a half to two minutes here, README).  That time belongs to no measurement: campaigns, the
-bench, the profile, ``cilqg plan`` and the figures call `warm_up` before they time anything.
+yet, compiles them: one and a half to two minutes on this project's machine, README).  That time
+belongs to no measurement: campaigns, the bench, the profile, ``cilqg plan`` and the figures call
+`warm_up` before they time anything.
 """
 import time
 
