@@ -28,7 +28,7 @@ import numpy as np
 from .jit import njit
 from .belief import COV_NONE, covariance_along
 from .geometry import polygon_distance
-from .model import NX, arc_step, curvature, rollout
+from .model import NX, advance, curvature, rollout
 
 TAU = 1.0     # [s] time constant of the tracking feedback
 INSET = 1e-3  # the controls stay this share of the bound's range inside it: a barrier start is strictly feasible
@@ -38,11 +38,11 @@ INSET = 1e-3  # the controls stay this share of the bound's range inside it: a b
 def track(x0, Xr, Ur, u_lo, u_hi, dt, wheelbase, X, U):
     """Roll the model out from ``x0`` under the feedback law of the module docstring following the
     states ``Xr`` (N+1, 4) with feedforward controls ``Ur`` (N, 2); the controls into ``U``, the
-    rollout into ``X``; returns ``(X, U)``.  The state is carried in scalars (no row views: a replan
-    follows its warm start in some 40 % less time), each step `model.dynamics`'s ``f(x, u, 0)``."""
-    px, py, v, th = x0[0], x0[1], x0[2], x0[3]
-    X[0, 0], X[0, 1], X[0, 2], X[0, 3] = px, py, v, th
+    rollout into ``X`` (`model.advance`, no row views); returns ``(X, U)``."""
+    for a in range(NX):
+        X[0, a] = x0[a]
     for k in range(U.shape[0]):
+        px, py, v, th = X[k, 0], X[k, 1], X[k, 2], X[k, 3]
         c, s = np.cos(Xr[k, 3]), np.sin(Xr[k, 3])
         dx, dy = px - Xr[k, 0], py - Xr[k, 1]
         e_lon, e_lat = c * dx + s * dy, -s * dx + c * dy
@@ -54,9 +54,7 @@ def track(x0, Xr, Ur, u_lo, u_hi, dt, wheelbase, X, U):
         for i, want in ((0, acc), (1, np.arctan(wheelbase * kappa))):  # strictly inside the bounds
             inset = INSET * (u_hi[i] - u_lo[i])
             U[k, i] = min(max(want, u_lo[i] + inset), u_hi[i] - inset)
-        # `model.dynamics` with w = 0, its additions of the zero noise included (the same bits)
-        px, py, v, th = arc_step(px, py, v, th, U[k, 0] + 0.0, curvature(U[k, 1], wheelbase) + 0.0, dt)
-        X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = px, py, v, th
+        advance(X, U, k, dt, wheelbase)
     return X, U
 
 

@@ -216,8 +216,12 @@ def shift_states(states, dt):
 
 def kernel_settings(problem, method, warm=False):
     """The `solver.Settings` of ``problem`` solved with ``method``; ``warm``: from a warm start."""
-    return _settings(problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z),
-                     float(problem.meas_floor), method, bool(warm))
+    return _settings(*_settings_key(problem), method, bool(warm))
+
+
+def _settings_key(problem):
+    """What of ``problem`` its kernel settings depend on, by value (the cache key of `_settings`)."""
+    return problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z), float(problem.meas_floor)
 
 
 @lru_cache(maxsize=64)
@@ -320,8 +324,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         starts = cold_starts(problem, m, u_lo, u_hi, detour)
     common = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
               np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
-    settings = _settings_by_start(problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z),
-                                  float(problem.meas_floor), m, warm)
+    settings = _settings_by_start(*_settings_key(problem), m, warm)
     compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
     gates = obstacle_gates(problem)
     nc = n_state_constraints.py_func(common[4])  # the kernel's own count, without a call into numba
