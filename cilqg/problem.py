@@ -15,6 +15,7 @@ from .infeasible import BRAKING, ZERO, cold_runs, run_plan
 from .timing import PHASE_NAMES, timer as phase_timer
 from .guess import blocking_obstacle, detours, obstacle_gates, track
 from .ilqr import plan_tracking_cost
+from .interrupts import critical
 from .refine import run_refine
 
 
@@ -287,6 +288,7 @@ def cold_starts(problem, method, u_lo, u_hi, detour=True):
     return [(U, _NO_START, False, "cold" if j == 0 else "detour") for j, U in enumerate([np.zeros((N, NU))] + found)]
 
 
+@critical  # a signal during the solve is handled when it returns (numba's dispatch must not raise)
 def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=None, detour=True):
     """Plan from ``problem``'s initial belief with ``method``; never raises on a hard instance.
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from cilqg import interrupts
 from montecarlo import cli
 from montecarlo.cli import validate as cli_validate
 from montecarlo.errors import CampaignAborted
@@ -141,13 +142,13 @@ def _describe(pids):
     return "; ".join(out)
 
 
-def _stored(out):
-    """Episodes in the store of ``out`` (0 while it is being created)."""
+def _stored(out, method="gbsp"):
+    """Episodes of ``method`` in the store of ``out`` (0 while it is being created)."""
     if not store_path(out).is_file():
         return 0
     try:
         with Store(out, readonly=True) as st:
-            return len(st.finished("gbsp"))
+            return len(st.finished(method))
     except sqlite3.Error:
         return 0
 
@@ -255,6 +256,63 @@ def test_killed_parent_leaves_no_process_and_resume_completes(scenario_file, kil
     res = run_campaign(scenario_file, out=out, resume=True, jobs=2, progress=False)
     assert res["episodes_run"] == KILL_EPISODES - stored
     assert rows(out) == rows(kill_reference)
+
+
+def test_a_signal_during_a_critical_call_is_handled_when_it_returns():
+    """`cilqg.interrupts`: inside a critical call a handled signal is only recorded, and its handler
+    runs (once, however many arrived) when the outermost call returns or raises; outside, at once."""
+    events = []
+
+    @interrupts.critical
+    def work(inner=False):
+        signal.raise_signal(signal.SIGUSR1)
+        signal.raise_signal(signal.SIGUSR1)
+        if inner:
+            work()  # a nested critical call does not deliver it
+        events.append("work done")
+        return 7
+
+    previous = signal.getsignal(signal.SIGUSR1)
+    with interrupts.handling(signal.SIGUSR1, lambda signum, frame: events.append(f"handled {signum}")):
+        assert work() == 7
+        assert events == ["work done", f"handled {signal.SIGUSR1}"]
+        assert work(inner=True) == 7
+        assert events[2:] == ["work done", "work done", f"handled {signal.SIGUSR1}"]
+        signal.raise_signal(signal.SIGUSR1)
+        assert events[-1] == f"handled {signal.SIGUSR1}" and len(events) == 6
+    assert signal.getsignal(signal.SIGUSR1) is previous
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+    with interrupts.handling(signal.SIGUSR1, stop):
+        with pytest.raises(KeyboardInterrupt):
+            work()
+    assert events[-1] == "work done"  # the call finished before the handler raised
+
+
+def test_an_in_process_campaign_stops_cleanly_in_the_middle_of_its_solves(tmp_path):
+    """``--jobs 1`` solves in the main process.  A signal arriving while numba's dispatcher typed a
+    kernel's arguments raised there and crashed the process (segmentation fault, exit 139, no
+    resume command) in 4 of 6 interrupts.  Now it is handled when the solve returns
+    (`cilqg.interrupts`): two SIGINTs and two SIGTERMs, each where it happens to fall."""
+    for attempt, sig in enumerate([signal.SIGINT, signal.SIGTERM] * 2):
+        out = tmp_path / f"run{attempt}"
+        cmd = [sys.executable, "-m", "montecarlo.cli", "validate", "two-static", "--methods", "cilqg",
+               "--episodes", "10000", "--jobs", "1", "--out", str(out)]  # the built-in's solves: 4 of 6 crashed
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                                text=True, preexec_fn=_sigint_default)
+        try:
+            deadline = time.monotonic() + 900  # a cold numba cache compiles first
+            while _stored(out, "cilqg") < 2 and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert proc.poll() is None, "the run ended before the signal"
+            os.kill(proc.pid, sig)
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            proc.kill()
+            proc.wait()
+        assert proc.returncode == {signal.SIGTERM: 143, signal.SIGINT: 130}[sig], (sig.name, stderr[-2000:])
+        assert "campaign interrupted;" in stderr and f"--resume --out {out} --jobs 1" in stderr
 
 
 # ------------------------------------------------------------------ 3. the default run directory stays in logs/

@@ -6,8 +6,10 @@ file, impossible value) raises `montecarlo.errors.UsageError` or `scenarios.load
 and ends in one line on stderr and exit status 2, with nothing half-written.
 """
 import argparse
+import signal
 import sys
 
+from cilqg.interrupts import handling
 from scenarios.loader import ScenarioError
 
 from ..errors import UsageError
@@ -72,7 +74,8 @@ def main(argv=None):
         args, extra = parser.parse_known_args(argv)
         if extra:
             parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
-        return int(args._run(args) or 0)
+        with handling(signal.SIGINT):  # Ctrl-C during a solve is raised when it returns (cilqg.interrupts)
+            return int(args._run(args) or 0)
     except (UsageError, ScenarioError) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2

@@ -4,13 +4,12 @@ Exit status: 0 when the campaign ran, 1 when it stopped on an error (a crashed w
 cluster without workers) or when not one episode of any method could be measured (all failed),
 2 for a usage error, 130 on Ctrl-C and 143 on SIGTERM (both a clean stop that prints how to resume).
 """
-import contextlib
 import functools
 import json
 import signal
 import sys
-import threading
 
+from cilqg.interrupts import handling
 from cilqg.problem import METHODS
 
 from ..errors import CampaignAborted, UsageError
@@ -29,23 +28,15 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised in the main thread like Ctrl-C so that the campaign stops the same clean way."""
 
 
-@contextlib.contextmanager
 def sigterm_as_interrupt():
     """While the block runs, the first SIGTERM raises `Terminated` (later ones are ignored while
-    the campaign stops); the previous handler comes back afterwards."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
+    the campaign stops), after the solve under way (`cilqg.interrupts`); the previous handler comes
+    back afterwards."""
     def handler(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise Terminated(f"signal {signum}")
 
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    return handling(signal.SIGTERM, handler)
 
 
 def _pct(x, digits=2):
