@@ -128,7 +128,8 @@ def test_plots_referenced_exist_and_are_pngs(campaign, md_report):
     assert not [p.name for p in campaign.iterdir() if p.name.startswith(".")]
 
 
-def test_html_via_the_cli(campaign, capsys):
+def test_html_via_the_cli(campaign, md_report, capsys):
+    md_plots = {f.name: f.stat().st_mtime_ns for f in (campaign / report.REPORT_DIRNAME).iterdir()}
     rc = cli.main(["report", str(campaign), "--format", "html", "--no-screenshots"])
     assert rc == 0
     html = (campaign / "report.html").read_text(encoding="utf-8")
@@ -142,7 +143,10 @@ def test_html_via_the_cli(campaign, capsys):
         assert not rel.startswith(("/", "http")), rel        # relative, nothing fetched from elsewhere
         assert (campaign / rel).stat().st_size > 5000
     assert "<link" not in html and "<script" not in html
-    assert (campaign / "report.md").is_file()                 # the markdown report is still there
+    assert all(rel.startswith(f"{report.PLOT_DIRNAMES['html']}/") for rel in imgs)
+    # the markdown report is still there, and its pictures (screenshots too) untouched
+    assert (campaign / "report.md").is_file()
+    assert {f.name: f.stat().st_mtime_ns for f in (campaign / report.REPORT_DIRNAME).iterdir()} == md_plots
 
 
 @pytest.mark.parametrize("kind", ["missing", "empty", "file"])
@@ -162,7 +166,7 @@ def test_bad_dir_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, kind
 
 def test_failed_episodes_are_counted_and_reported(campaign, tmp_path):
     run = tmp_path / "run"
-    shutil.copytree(campaign, run, ignore=shutil.ignore_patterns("report", "report.*"))
+    shutil.copytree(campaign, run, ignore=shutil.ignore_patterns("report", "report-html", "report.*"))
     with Store(run) as st:
         st.write_episode(EpisodeResult(method="cilqr", index=EPISODES, status=EPISODE_ERROR, error="Traceback\nboom"))
     path = report.write_report(run, screenshots=False)
@@ -234,7 +238,7 @@ def test_html_leads_with_the_verdicts_and_folds_the_scenario(campaign):
     first_table = text.index("<table>")
     assert "verdict</th>" in text[first_table:text.index("</table>")]   # the first table is the verdicts'
     imgs = _images(text, "html")
-    assert imgs[0] == f"{report.REPORT_DIRNAME}/{report.PLOT_FILES['violation']}"
+    assert imgs[0] == f"{report.PLOT_DIRNAMES['html']}/{report.PLOT_FILES['violation']}"
     assert text.index("<thead><tr><th>parameter</th>") > text.index(f'<img src="{imgs[1]}"')
     with Store(campaign, readonly=True) as st:
         scenario_text = st.run_meta()["scenario_text"]

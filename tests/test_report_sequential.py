@@ -162,13 +162,14 @@ def test_the_plot_draws_the_stored_numbers(seq_run):
 def test_episodes_after_the_last_look_are_left_out(seq_run, tmp_path):
     src, res = seq_run
     run = tmp_path / "run"
-    shutil.copytree(src, run, ignore=shutil.ignore_patterns("report", "report.*"))
+    shutil.copytree(src, run, ignore=shutil.ignore_patterns("report", "report-html", "report.*"))
     with Store(run) as st:
         st.write_episode(EpisodeResult(method="cilqr", index=MAX_EPISODES + 5, status=EPISODE_ERROR, error="boom"))
     text = report.write_report(run, fmt="html", screenshots=False).read_text(encoding="utf-8")
     assert "1 stored episode(s) after the last look are left out" in text
     assert re.findall(r"<h2>(.*?)</h2>", text) == list(report.SECTIONS)
-    assert f'<img src="{SEQ_PLOT}"' in text and (run / SEQ_PLOT).is_file()
+    html_plot = f"{report.PLOT_DIRNAMES['html']}/{report.SEQUENTIAL_PLOT_FILES['sequential']}"
+    assert f'<img src="{html_plot}"' in text and (run / html_plot).is_file()
     s = res["methods"]["cilqr"]
     row = re.search(r"<tr><td><code>cilqr</code></td><td>(\d+)</td><td>(\d+)</td>", text)
     assert (int(row[1]), int(row[2])) == (s["episodes"], s["failed_episodes"])   # the failed one is not counted

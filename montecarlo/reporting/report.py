@@ -3,7 +3,8 @@
 Nothing is re-simulated: every number and plot comes from the SQLite store of the run directory
 (read through `montecarlo.reporting.data`).  The report is ``DIR/report.md`` (or ``DIR/report.html``,
 self-contained apart from the PNGs, which it references relatively) and its plots are
-``DIR/report/*.png``.
+``DIR/report/*.png`` (``DIR/report-html/*.png`` for the html one, so that either can be written
+without breaking the other's pictures).
 
 Sections (`SECTIONS`; one row / panel per method in each), verdicts first:
 
@@ -66,9 +67,13 @@ from .sections import (SECTIONS, section_calibration, section_fan, section_itera
                        summary_line)
 from .sequential_plot import plot_sequential
 
-__all__ = ["write_report", "build", "PLOT_FILES", "SEQUENTIAL_PLOT_FILES", "REPORT_DIRNAME", "SECTIONS", "FORMATS"]
+__all__ = ["write_report", "build", "PLOT_FILES", "SEQUENTIAL_PLOT_FILES", "REPORT_DIRNAME", "PLOT_DIRNAMES", "SECTIONS",
+           "FORMATS"]
 
 REPORT_DIRNAME = "report"
+#: the plots' folder of each format's document: each has its own, so that writing one never removes
+#: a picture the other links
+PLOT_DIRNAMES = {"md": REPORT_DIRNAME, "html": f"{REPORT_DIRNAME}-html"}
 FORMATS = ("md", "html")
 SCREENSHOTS_PER_METHOD = 1   # viewer pictures per method (each takes seconds)
 
@@ -87,7 +92,7 @@ SEQUENTIAL_PLOT_FILES = {"sequential": "sequential_test.png"}
 
 
 # ============================================================================ assembly
-def _screenshots(run_dir, meta, data, worst, tmp_dir, enabled, timeout):
+def _screenshots(run_dir, meta, data, worst, tmp_dir, enabled, timeout, dirname=REPORT_DIRNAME):
     """Per method: ``[("png", idx, relpath) | ("text", idx, line)]`` for the worst recorded episodes,
     each picture taken at the episode's worst step and framed on the vehicle and that constraint."""
     out = {}
@@ -111,7 +116,7 @@ def _screenshots(run_dir, meta, data, worst, tmp_dir, enabled, timeout):
             try:
                 screenshot(rrd, Path(tmp_dir) / name, timeout=timeout, step=step,
                            constraint=names[cons] if cons >= 0 else None)
-                items.append(("png", idx, f"{REPORT_DIRNAME}/{name}"))
+                items.append(("png", idx, f"{dirname}/{name}"))
             except ScreenshotUnavailable as exc:
                 items.append(("text", idx, f"Screenshot of `{md.name}` episode {idx} unavailable ({exc}); "
                                            f"recordings: {where}."))
@@ -122,8 +127,9 @@ def _screenshots(run_dir, meta, data, worst, tmp_dir, enabled, timeout):
     return out
 
 
-def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot_timeout=60.0):
-    """Write every plot into ``out_dir`` and return the `Doc` (image paths relative to ``run_dir``)."""
+def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot_timeout=60.0, dirname=REPORT_DIRNAME):
+    """Write every plot into ``out_dir`` and return the `Doc` (image paths relative to ``run_dir``, in its
+    folder ``dirname``, where ``out_dir`` will be)."""
     p = float(meta["p"])
     dt = float(meta.get("dt") or 1.0)
     scenario = stored_scenario(meta)
@@ -146,10 +152,10 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
     plot_calibration(data, cals, dt, p, files["calibration"])
     plot_by_replan(data, p, dt, files["by_replan"])
     plot_worst(data, worst, dt, files["worst"])
-    shots = _screenshots(run_dir, meta, data, worst, out_dir, screenshots, screenshot_timeout)
+    shots = _screenshots(run_dir, meta, data, worst, out_dir, screenshots, screenshot_timeout, dirname)
 
     def rel(key):
-        return f"{REPORT_DIRNAME}/{files[key].name}"
+        return f"{dirname}/{files[key].name}"
 
     doc = Doc()
     doc.h(1, f"Validation report: `{meta.get('scenario_name', '?')}`")
@@ -170,21 +176,23 @@ def build(run_dir, store_file, meta, data, out_dir, screenshots=True, screenshot
 
 
 def write_report(run_dir, fmt="md", screenshots=True, screenshot_timeout=60.0):
-    """Write ``DIR/report.<fmt>`` and ``DIR/report/*.png`` atomically; returns the document's path."""
+    """Write ``DIR/report.<fmt>`` and its plots (``DIR/report/*.png``; html: ``DIR/report-html/``)
+    atomically; returns the document's path."""
     if fmt not in FORMATS:
         raise UsageError(f"report: --format must be one of {', '.join(FORMATS)} (got {fmt!r})")
     run_dir, store_file, meta, data = load_campaign(run_dir)
     tag = f"{os.getpid()}-{os.urandom(3).hex()}"
-    tmp_dir = run_dir / f".{REPORT_DIRNAME}.tmp-{tag}"
-    final_dir = run_dir / REPORT_DIRNAME
-    old_dir = run_dir / f".{REPORT_DIRNAME}.old-{tag}"
+    dirname = PLOT_DIRNAMES[fmt]
+    tmp_dir = run_dir / f".{dirname}.tmp-{tag}"
+    final_dir = run_dir / dirname
+    old_dir = run_dir / f".{dirname}.old-{tag}"
     doc_path = run_dir / f"report.{fmt}"
     try:
         tmp_dir.mkdir()
     except OSError as err:
         raise UsageError(f"report: cannot write into {str(run_dir)!r} ({err.strerror or err})") from None
     try:
-        doc = build(run_dir, store_file, meta, data, tmp_dir, screenshots, screenshot_timeout)
+        doc = build(run_dir, store_file, meta, data, tmp_dir, screenshots, screenshot_timeout, dirname)
         text = doc.markdown() if fmt == "md" else doc.html(f"Validation report: {meta.get('scenario_name', '')}")
         with atomic_write(doc_path, "w", encoding="utf-8") as fh:
             fh.write(text)
