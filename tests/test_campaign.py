@@ -220,6 +220,14 @@ def test_log_sample_records_the_chosen_episodes(reference, tmp_path):
     assert logged and all(r["mcap"] for r in logged.values())
     assert res["log_policy"] == "sample:2"
 
+    # a resume with another policy records the new episodes under it, and the run keeps its own
+    res = run_campaign(reference_scenario(reference), "cilqg", 6, 1, 5, out, resume=True, log="none", progress=False)
+    assert res["log_policy"] == "none" and res["episodes_run"] == 2
+    with Store(out) as st:
+        meta = st.run_meta()
+        assert {r["idx"] for r in st.episode_rows("cilqg") if r["mcap"] or r["rrd"]} == chosen
+    assert meta["log_policy"] == "sample:2" and [r["log_policy"] for r in meta["resumes"]] == ["none"]
+
 
 # ------------------------------------------------------------------ the command line
 @pytest.mark.parametrize("flags, needle", [

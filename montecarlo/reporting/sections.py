@@ -489,7 +489,9 @@ def section_params(doc, meta, data, store_file, run_dir):
         ("command line", f"`{_argv(meta.get('argv'))}`"),
     ]
     for r in meta.get("resumes") or []:
-        rows.append(("resumed", f"{r.get('time', '—')}: `{_argv(r.get('argv'))}`"))
+        policy = r.get("log_policy")
+        other = f" (recording policy {policy})" if policy and policy != meta.get("log_policy") else ""
+        rows.append(("resumed", f"{r.get('time', '—')}: `{_argv(r.get('argv'))}`{other}"))
     rows.append(("store", f"`{store_file}`"))
     doc.table(("parameter", "value"), rows)
     count = ("--until-settled --batch B --max-episodes N" if any(md.seq is not None for md in data)

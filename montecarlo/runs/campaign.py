@@ -284,10 +284,11 @@ def _write_meta(store, plan, scenario, argv):
             "argv": list(argv), "log_policy": plan["policy"].spec, "store_version": 1, "resumes": []})
         return
     methods = list(dict.fromkeys(list(stored.get("methods") or []) + plan["methods"]))
+    # the run keeps the recording policy it began with; a resume with another `--log` says so in its own entry
     store.write_run({"methods": methods, "episodes": max(int(stored.get("episodes") or 0), plan["episodes"]),
-                     "log_policy": plan["policy"].spec,
                      "resumes": list(stored.get("resumes") or []) + [{"time": now, "argv": list(argv),
-                                                                      "package_version": _package_version()}]})
+                                                                      "package_version": _package_version(),
+                                                                      "log_policy": plan["policy"].spec}]})
 
 
 def _method_result(store, method, scenario, meta):
