@@ -205,6 +205,7 @@ BAD_FLAGS = [
     ("plan-method-empty", ["plan", "two-static", "--method", ""], "--method: no method given"),
     ("plan-method-unknown", ["plan", "two-static", "--method", "nope"], "--method: unknown method 'nope'"),
     ("plan-two-methods", ["plan", "two-static", "--method", "cilqg,cilqr"], "--method: one method expected"),
+    ("plan-plot-not-png", ["plan", "two-static", "--plot", "plan.txt"], "--plot plan.txt: the plot is a PNG"),
     ("profile-method-unknown", ["profile", "two-static", "--method", "nope"], "--method: unknown method 'nope'"),
     ("profile-runs-0", ["profile", "two-static", "--runs", "0"], "--runs"),
     ("profile-runs-abc", ["profile", "two-static", "--runs", "abc"], "argument --runs"),

@@ -12,7 +12,8 @@ import pytest
 from mcap.reader import make_reader
 
 from cilqg.problem import solve
-from montecarlo import cli
+from montecarlo import cli, warmup
+from montecarlo.recording import catalog
 from montecarlo.runs.campaign import run_campaign
 from montecarlo.reporting.timing import PHASES, profile
 from montecarlo.results.store import Store
@@ -59,14 +60,22 @@ def test_recorded_episode_matches_the_store(violations_run):
     np.testing.assert_allclose(np.array(states, dtype=float), stored, rtol=0, atol=1e-12)
 
 
-def test_record_reproduces_the_campaign_row_from_its_seed(violations_run, small_scenario, tmp_path, capsys):
+def test_record_reproduces_the_campaign_row_from_its_seed(violations_run, small_scenario, tmp_path, capsys,
+                                                         monkeypatch):
     out, _ = violations_run
+    solves = []  # the warm-up: a cold solve and a replan from it, before the episode's first step
+    real_solve, real_run = warmup.solve, catalog.run_episode
+    monkeypatch.setattr(warmup, "_WARM", set())
+    monkeypatch.setattr(warmup, "solve", lambda *a, **k: solves.append(k.get("warm_start") is not None)
+                        or real_solve(*a, **k))
+    monkeypatch.setattr(catalog, "run_episode", lambda *a, **k: solves.append("episode") or real_run(*a, **k))
     with Store(out) as store:
         row = store.episode_rows("cilqr")[4]
         steps = [s for s in store.step_rows("cilqr") if s["idx"] == row["idx"]]
     rc = cli.main(["record", small_scenario, "--method", "cilqr", "--episode", str(row["idx"]), "--seed", "3",
                    "--out", str(tmp_path)])
     assert rc == 0
+    assert solves == [False, True, "episode"]
     mcap = tmp_path / "episodes" / f"cilqr-{row['idx']}.mcap"
     assert mcap.is_file() and (tmp_path / "episodes" / f"cilqr-{row['idx']}.rrd").is_file()
     import json

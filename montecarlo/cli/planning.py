@@ -6,6 +6,7 @@ import numpy as np
 from cilqg.problem import METHODS
 from scenarios.loader import builtin_names, load
 
+from ..errors import UsageError
 from ..names import method_names
 from ..reporting.planning import plan_summary, plot_plan
 from ..files import writable_file
@@ -56,6 +57,8 @@ def add_plan_arguments(p):
 def run_plan(args):
     (method,) = method_names(args.method, flag="--method", allow_many=False)
     if args.plot:
+        if not args.plot.lower().endswith(".png"):
+            raise UsageError(f"--plot {args.plot}: the plot is a PNG image, so its name must end in .png")
         writable_file(args.plot, "--plot")   # before the solve
     sc = load(args.scenario)
     if args.refine:

@@ -10,6 +10,7 @@ from ..recording.catalog import recorded_episodes, rerecord
 from ..recording.viewer import ScreenshotUnavailable, open_viewer, screenshot
 from ..runs.importance import read_proposal
 from ..runs.rare import weighted_streams
+from ..warmup import warm_up
 
 
 # ------------------------------------------------------------------ record
@@ -37,6 +38,7 @@ def run_record(args):
         ws = weighted_streams(sc, aim.proposal, args.seed, args.episode)
         streams, info = ws.streams, {"proposal_sha256": aim.sha256, "component": int(ws.component)}
     out = Path(args.out) if args.out else Path("logs") / f"record-{sc.name}"
+    warm_up(sc.problem(), method)  # the recording's solve times leave out loading the kernels
     t0 = time.perf_counter()
     try:
         result, paths = rerecord(sc, method, args.episode, args.seed, out, streams=streams, seed_info=info)
@@ -74,8 +76,8 @@ def run_replay(args):
     if args.episode is not None:
         rows = [r for r in rows if r[1] == args.episode]
     if not rows:
-        which = f" episode {args.episode}" if args.episode is not None else ""
-        raise UsageError(f"{run_dir}: no recorded{which} episode"
+        which = f"episode {args.episode}" if args.episode is not None else "episode"
+        raise UsageError(f"{run_dir}: no recorded {which}"
                          f"{' of ' + args.method if args.method else ''} (campaigns log with --log; "
                          f"`cilqg record` re-runs one episode from its seed)")
     method, index, violating, rrd, mcap = rows[0]
