@@ -67,8 +67,8 @@ from .sections import (SECTIONS, section_calibration, section_fan, section_itera
                        summary_line)
 from .sequential_plot import plot_sequential
 
-__all__ = ["write_report", "build", "PLOT_FILES", "SEQUENTIAL_PLOT_FILES", "REPORT_DIRNAME", "PLOT_DIRNAMES", "SECTIONS",
-           "FORMATS"]
+__all__ = ["write_report", "build", "PLOT_FILES", "SEQUENTIAL_PLOT_FILES", "REPORT_DIRNAME", "PLOT_DIRNAMES",
+           "SECTIONS", "FORMATS"]
 
 REPORT_DIRNAME = "report"
 #: the plots' folder of each format's document: each has its own, so that writing one never removes
