@@ -1,5 +1,6 @@
 """`cilqg compare`: methods of several campaigns side by side, its closed-loop cost and obstacle passage."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -64,6 +65,10 @@ def test_compare_rows_and_cli(scenario_file, tmp_path, capsys):
     assert cli.main(["compare", str(out)]) == 0
     table = capsys.readouterr().out.splitlines()
     assert table[0].startswith("| scenario | method |") and len(table) == 4
+    # the same run twice (here once through a relative path) is refused, not shown twice
+    assert cli.main(["compare", str(out), os.path.relpath(out)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.count("\n") == 1 and "the same run directory as" in captured.err
 
 
 def test_compare_without_a_store_is_one_line_and_exit_2(tmp_path, capsys):

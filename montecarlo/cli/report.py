@@ -1,6 +1,7 @@
 """``cilqg report DIR``: the validation report of a campaign, from its store; ``cilqg compare DIR...``:
 methods of several campaigns side by side."""
 import json
+import os
 
 from ..errors import UsageError
 from ..reporting.data import stored_scenario
@@ -41,9 +42,13 @@ def _scenario_of(meta):
 
 
 def run_compare(args):
+    seen = {}
     for d in args.dirs:
         if not has_store(d):
             raise UsageError(f"compare: {d}: no campaign store (campaign.sqlite) there")
+        same = seen.setdefault(os.path.realpath(d), d)
+        if same is not d:
+            raise UsageError(f"compare: {d}: the same run directory as {same} (each run is compared once)")
     rows = compare_runs(args.dirs, _scenario_of)
     print(json.dumps(rows, indent=1) if args.json else format_comparison(rows))
     return 0
