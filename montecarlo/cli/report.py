@@ -46,9 +46,10 @@ def run_compare(args):
     for d in args.dirs:
         if not has_store(d):
             raise UsageError(f"compare: {d}: no campaign store (campaign.sqlite) there")
-        same = seen.setdefault(os.path.realpath(d), d)
-        if same is not d:
-            raise UsageError(f"compare: {d}: the same run directory as {same} (each run is compared once)")
+        key = os.path.realpath(d)
+        if key in seen:
+            raise UsageError(f"compare: {d}: the same run directory as {seen[key]} (each run is compared once)")
+        seen[key] = d
     rows = compare_runs(args.dirs, _scenario_of)
     print(json.dumps(rows, indent=1) if args.json else format_comparison(rows))
     return 0
