@@ -9,16 +9,25 @@ from cilqg.problem import state_constraint_names as _planner_names
 
 from .errors import UsageError
 
-__all__ = ["method_names", "state_constraint_names", "CONTROL_CONSTRAINT_NAMES"]
+__all__ = ["comma_names", "method_names", "state_constraint_names", "CONTROL_CONSTRAINT_NAMES"]
+
+
+def comma_names(text, flag, what):
+    """The names of a comma-separated ``flag`` value (or a list), stripped, duplicates dropped; none, or an
+    empty one (``a,,b``, a trailing comma), is a `UsageError` naming ``flag``."""
+    raw = [] if text is None else text.split(",") if isinstance(text, str) else [str(m) for m in text]
+    names = [m.strip() for m in raw]
+    if not any(names):
+        raise UsageError(f"{flag}: no {what} given")
+    if not all(names):
+        raise UsageError(f"{flag}: an empty {what} name in {text if isinstance(text, str) else ','.join(raw)!r}")
+    return list(dict.fromkeys(names))
 
 
 def method_names(text, flag="--methods", allow_many=True):
     """The method names of a ``--method``/``--methods`` value (a comma-separated string or a list),
     duplicates dropped; an empty or unknown name is a `UsageError` naming ``flag`` and the choices."""
-    raw = [] if text is None else text.split(",") if isinstance(text, str) else [str(m) for m in text]
-    names = list(dict.fromkeys(m.strip() for m in raw if m.strip()))
-    if not names:
-        raise UsageError(f"{flag}: no method given")
+    names = comma_names(text, flag, "method")
     if not allow_many and len(names) > 1:
         raise UsageError(f"{flag}: one method expected, got {','.join(names)}")
     for name in names:

@@ -54,6 +54,7 @@ def test_compare_rows_and_cli(scenario_file, tmp_path, capsys):
     assert [r["method"] for r in rows] == ["cilqr", "cilqg-cl"]
     for r in rows:
         assert r["episodes"] == 3 and 0.0 <= r["infeasible_replans"] <= 1.0 and r["tracking_cost_mean"] > 0.0
+        assert r["workers"] == [1]   # in-process: the solve times were taken with one worker at a time
         assert r["verdict"] in ("holds", "violated", "inconclusive")
         with Store(out, readonly=True) as st:
             by = arrays_summary(st.arrays(r["method"]), p=0.98)["violations_by_replan"]
@@ -65,6 +66,8 @@ def test_compare_rows_and_cli(scenario_file, tmp_path, capsys):
     assert cli.main(["compare", str(out)]) == 0
     table = capsys.readouterr().out.splitlines()
     assert table[0].startswith("| scenario | method |") and len(table) == 4
+    assert table[0].endswith("| solve ms mean / p95 (workers at once) |")
+    assert all(ln.endswith(" (1) |") for ln in table[2:])
     # the same run twice (here once through a relative path) is refused, not shown twice
     assert cli.main(["compare", str(out), os.path.relpath(out)]) == 2
     captured = capsys.readouterr()

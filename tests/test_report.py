@@ -112,6 +112,10 @@ def test_every_section_and_the_store_numbers(campaign, md_report):
     for r in srows:
         s = sums[r[0].strip("`")][0]
         assert r[2] == f"{s['solve_ms']['p50']:.3f}" and r[5] == f"{s['solve_ms']['max']:.3f}"
+    # ... taken with how many workers at once: the campaign ran in-process
+    assert meta["workers"] == 1 and meta["backend"] == "loky"
+    assert f"Timed with 1 worker process(es) at once (this run) on a {meta['machine']['cpu_count']}-core machine." \
+        in text and "| workers at once | 1 |" in text
 
 
 def test_plots_referenced_exist_and_are_pngs(campaign, md_report):
@@ -328,3 +332,15 @@ def test_the_expected_violations_table_comes_from_the_stored_predictions(campaig
     for r in rows:
         risk = expected["cilqg"][int(r[1].removeprefix("obstacle"))]
         assert int(r[2]) == risk["observed"] and r[3] == f"{risk['predicted']:.1f}"
+
+
+def test_the_solve_times_say_how_many_workers_ran_at_once():
+    from montecarlo.reporting.sections import _timed_with
+    two = {"workers": 2, "backend": "loky", "machine": {"cpu_count": 2},
+           "resumes": [{"workers": 1, "backend": "loky"}]}
+    text = _timed_with(two)
+    assert text.startswith("Timed with 2 / 1 worker process(es) at once (this run and its 1 resume(s)) "
+                           "on a 2-core machine.") and "slow each other's solves" in text
+    assert "slow each other" not in _timed_with({"workers": 1, "machine": {"cpu_count": 2}})
+    assert "Dask cluster" in _timed_with({"workers": 3, "backend": "dask", "machine": {"cpu_count": 2}})
+    assert _timed_with({"machine": {"cpu_count": 2}}).startswith("The store does not say how many workers")

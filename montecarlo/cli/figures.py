@@ -3,6 +3,7 @@ from cilqg.problem import METHODS
 from scenarios.loader import builtin_names
 
 from ..errors import UsageError
+from ..names import comma_names
 from ..reporting.figures import DEFAULT_OUT, FIGURES, write_figures
 from ..files import writable_folder
 
@@ -19,13 +20,11 @@ def _scenario_names(text):
     known = builtin_names()
     if text is None:
         return list(known)
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    if not names:
-        raise UsageError("--scenarios: no scenario given")
+    names = comma_names(text, "--scenarios", "scenario")
     for name in names:
         if name not in known:
             raise UsageError(f"unknown scenario {name!r} (choose from {', '.join(known)})")
-    return list(dict.fromkeys(names))
+    return names
 
 
 def _table(results):

@@ -6,7 +6,7 @@ from cilqg.problem import METHODS
 from scenarios.loader import builtin_names, load
 
 from ..errors import UsageError
-from ..names import method_names
+from ..names import comma_names, method_names
 from .planning import REFINE_HELP
 from ..reporting.paper import PAPER_TABLE_I
 from ..reporting.timing import bench, profile, replans
@@ -37,9 +37,7 @@ def run_bench(args):
     if args.replans is not None and args.replans < 1:
         raise UsageError(f"--replans must be >= 1 (got {args.replans})")
     methods = method_names(args.methods) if args.methods else ["cilqg"] if args.replans else list(METHODS)
-    names = builtin_names() if args.scenarios is None else [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    if not names:
-        raise UsageError("--scenarios: no scenario given")
+    names = builtin_names() if args.scenarios is None else comma_names(args.scenarios, "--scenarios", "scenario")
     scenarios = [load(n) for n in names]
     if args.refine:
         scenarios = [sc.refined() for sc in scenarios]

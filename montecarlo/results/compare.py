@@ -18,14 +18,15 @@ Per (scenario, method) row, from the store alone (the scenario is rebuilt from i
 * the closed-loop tracking cost: ``sum_k e_k^T Q e_k + u_k^T R u_k`` over the executed steps, with
   ``e_k`` the true state's error to the reference point at its own projection (the first row of
   the planner's reference, `Scenario.reference_states`) and ``Q`` its first-step weight;
-* the solve times (mean and p95 of every replan).
+* the solve times (mean and p95 of every replan) and how many workers ran at once while they were taken
+  (``workers``: the run's, then each resume's, `store.worker_counts`).
 """
 import numpy as np
 
 from scenarios.scenario import Scenario
 
 from .stats import arrays_summary
-from .store import Store
+from .store import Store, worker_counts
 
 __all__ = ["compare_runs", "final_arclength", "passed_obstacles", "closed_loop_cost", "format_comparison"]
 
@@ -117,6 +118,7 @@ def _row(store, method, scenario, meta):
         "progress_speed_mean": float(np.mean(speed)) if len(speed) else None,
         "tracking_cost_mean": float(cost.mean()) if len(cost) else None,
         "solve_ms_mean": s["solve_ms"]["mean"], "solve_ms_p95": s["solve_ms"]["p95"],
+        "workers": worker_counts(meta),
     }
 
 
@@ -142,7 +144,7 @@ def format_comparison(rows):
     head = ("| scenario | method | episodes | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
             "| episode violation | infeasible / recovered / max-iter replans | violations after those unmet "
             "| passed obstacles "
-            "| time to stop (median) | progress speed | tracking cost | solve ms mean / p95 |")
+            "| time to stop (median) | progress speed | tracking cost | solve ms mean / p95 (workers at once) |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         worst = "-" if r["worst"] is None else f"k={r['worst'][0]} {r['worst'][1]}"
@@ -157,5 +159,5 @@ def format_comparison(rows):
             _pct(r["passed"], 1), "-" if t is None else ("> limit" if not np.isfinite(t) else f"{t:.1f} s"),
             "-" if r["progress_speed_mean"] is None else f"{r['progress_speed_mean']:.2f} m/s",
             "-" if r["tracking_cost_mean"] is None else f"{r['tracking_cost_mean']:.1f}",
-            f"{r['solve_ms_mean']:.2f} / {r['solve_ms_p95']:.2f} |"]))
+            f"{r['solve_ms_mean']:.2f} / {r['solve_ms_p95']:.2f} ({'/'.join(map(str, r['workers'])) or '-'}) |"]))
     return "\n".join(lines)

@@ -105,6 +105,14 @@ def has_store(path):
     return store_path(path).is_file()
 
 
+def worker_counts(meta):
+    """How many workers ran at once, as stored for the run and then for each resume (the solve times
+    depend on it: workers that share cores slow each other's solves); a run or resume made before
+    that was stored is left out."""
+    return [w for w in [meta.get("workers")] + [r.get("workers") for r in meta.get("resumes") or []]
+            if w is not None]
+
+
 def error_line(error, fallback="error"):
     """The line of a stored traceback that says what went wrong: its last non-blank line
     (``numpy.linalg.LinAlgError: Singular matrix``); ``fallback`` if there is none."""

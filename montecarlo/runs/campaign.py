@@ -270,7 +270,9 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
     return result
 
 
-def _write_meta(store, plan, scenario, argv):
+def _write_meta(store, plan, scenario, argv, workers, backend):
+    """The run's parameters; ``workers``: how many worker processes run at once (the solve times depend
+    on it: workers that share cores slow each other's solves), stored for the run and for each resume."""
     stored = plan["stored"]
     now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     if stored is None:
@@ -281,14 +283,16 @@ def _write_meta(store, plan, scenario, argv):
             "dt": scenario.dt, "state_names": state_constraint_names(scenario), "created": now,
             "machine": {"platform": platform.platform(), "python": platform.python_version(),
                         "cpu_count": os.cpu_count()},
-            "argv": list(argv), "log_policy": plan["policy"].spec, "store_version": 1, "resumes": []})
+            "argv": list(argv), "log_policy": plan["policy"].spec, "workers": workers, "backend": backend,
+            "store_version": 1, "resumes": []})
         return
     methods = list(dict.fromkeys(list(stored.get("methods") or []) + plan["methods"]))
     # the run keeps the recording policy it began with; a resume with another `--log` says so in its own entry
     store.write_run({"methods": methods, "episodes": max(int(stored.get("episodes") or 0), plan["episodes"]),
                      "resumes": list(stored.get("resumes") or []) + [{"time": now, "argv": list(argv),
                                                                       "package_version": _package_version(),
-                                                                      "log_policy": plan["policy"].spec}]})
+                                                                      "log_policy": plan["policy"].spec,
+                                                                      "workers": workers, "backend": backend}]})
 
 
 def _method_result(store, method, scenario, meta):
@@ -319,7 +323,9 @@ def _stream(tasks, in_process, backend, dask, jobs, plan, say):
 def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, announce, on_episode, argv, t0):
     scenario, methods, episodes, jobs, seed, policy, run_dir, pending = (
         plan[k] for k in ("scenario", "methods", "episodes", "jobs", "seed", "policy", "run_dir", "pending"))
-    _write_meta(store, plan, scenario, argv)
+    in_process = backend == "loky" and jobs == 1
+    workers = dask.workers if dask is not None else jobs
+    _write_meta(store, plan, scenario, argv, workers, backend)
     aims = plan["aims"]
     if aims:
         save_aims(run_dir, aims)
@@ -329,8 +335,6 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
     n_total = len(methods) * episodes
     stored_before = store.count(methods)  # what this run commits is counted in the store, not in the loop
 
-    in_process = backend == "loky" and jobs == 1
-    workers = dask.workers if dask is not None else jobs
     size = 1 if in_process else batch_size(n_pending, workers)
     # workers write recordings themselves when they see the parent's file system
     record_dir = str(run_dir) if (dask is None or dask.cluster is not None) else None
