@@ -267,6 +267,19 @@ def test_refuses_to_overwrite_or_resume_something_else(reference, scenario_file,
     assert rows(reference[0]) == before
 
 
+def test_a_resume_asking_for_fewer_episodes_says_the_run_keeps_them_all(reference, scenario_file, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(reference[0], run)
+    assert cli.main(["validate", scenario_file, "--resume", "--episodes", "3", "--out", str(run), "--json"]) == 0
+    captured = capsys.readouterr()
+    head = captured.err.splitlines()
+    assert "x 3 episodes, 0 to run (6 of them already stored)" in head[0]
+    assert head[1] == (f"--episodes 3 is below the {2 * EPISODES} episode(s) this run holds of cilqg, gbsp: none is "
+                       "removed, and the summary counts them all")
+    assert all(m["episodes"] == EPISODES for m in json.loads(captured.out)["methods"].values())
+    assert rows(run) == rows(reference[0])
+
+
 def test_cli_json_and_table(scenario_file, tmp_path, capsys):
     out = tmp_path / "run"
     rc = cli.main(["validate", scenario_file, "--methods", "cilqg", "--episodes", "3", "--jobs", "1", "--seed", "2",

@@ -345,7 +345,10 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
     if announce:
         where = "in-process" if in_process else f"{workers} {backend} workers"
         print(f"validate {scenario.name}: {len(methods)} method(s) x {episodes} episodes, {n_pending} to run "
-              f"({n_total - n_pending} already stored), {where}; run dir {run_dir}", file=sys.stderr)
+              f"({n_total - n_pending} of them already stored), {where}; run dir {run_dir}", file=sys.stderr)
+        if stored_before > n_total - n_pending:   # a resume asking for fewer episodes than the run holds
+            print(f"--episodes {episodes} is below the {stored_before} episode(s) this run holds of "
+                  f"{', '.join(methods)}: none is removed, and the summary counts them all", file=sys.stderr)
     bar = Progress(n_total, n_total - n_pending, workers=1 if in_process else min(workers, len(tasks)),
                    enabled=progress and sys.stderr.isatty())
     n_done, interrupted, crashed, stream = 0, None, None, None
