@@ -114,8 +114,8 @@ def test_every_section_and_the_store_numbers(campaign, md_report):
         assert r[2] == f"{s['solve_ms']['p50']:.3f}" and r[5] == f"{s['solve_ms']['max']:.3f}"
     # ... taken with how many workers at once: the campaign ran in-process
     assert meta["workers"] == 1 and meta["backend"] == "loky"
-    assert f"Timed with 1 worker process(es) at once (this run) on a {meta['machine']['cpu_count']}-core machine." \
-        in text and "| workers at once | 1 |" in text
+    assert f"Timed with 1 worker process at once (this run) on a {meta['machine']['cpu_count']}-core machine." \
+        in text and "| workers at once (run / each resume) | 1 |" in text
 
 
 def test_plots_referenced_exist_and_are_pngs(campaign, md_report):
@@ -339,8 +339,12 @@ def test_the_solve_times_say_how_many_workers_ran_at_once():
     two = {"workers": 2, "backend": "loky", "machine": {"cpu_count": 2},
            "resumes": [{"workers": 1, "backend": "loky"}]}
     text = _timed_with(two)
-    assert text.startswith("Timed with 2 / 1 worker process(es) at once (this run and its 1 resume(s)) "
+    assert text.startswith("Timed with 2 / 1 worker processes at once (this run and its 1 resume) "
                            "on a 2-core machine.") and "slow each other's solves" in text
-    assert "slow each other" not in _timed_with({"workers": 1, "machine": {"cpu_count": 2}})
+    ones = {"workers": 1, "machine": {"cpu_count": 2}, "resumes": [{"workers": 1}, {"workers": 1}]}
+    assert _timed_with(ones) == "Timed with 1 worker process at once (this run and its 2 resumes) on a 2-core machine."
+    old = {"machine": {"cpu_count": 2}, "resumes": [{"workers": 2}]}   # an old store, resumed
+    assert _timed_with(old).startswith("Timed with ? / 2 worker processes at once (this run and its 1 resume; "
+                                       "? = not recorded) on a 2-core machine.")
     assert "Dask cluster" in _timed_with({"workers": 3, "backend": "dask", "machine": {"cpu_count": 2}})
     assert _timed_with({"machine": {"cpu_count": 2}}).startswith("The store does not say how many workers")

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..results.stats import PLAN_STARTS, nees_band, start_mix
-from ..results.store import worker_counts
+from ..results.store import worker_counts, worker_text
 from .data import constraint_names, sequential_state
 from .derived import cold_solves, per_step_band, progress, solve_values
 from .document import (decided_text, fmt_band, fmt_num, fmt_rate, is_sequential, stopping_text, undersampled_text,
@@ -282,15 +282,20 @@ def section_solve(doc, meta, data, rel):
 def _timed_with(meta):
     """The sentence that says under how many concurrent workers the solve times were taken."""
     counts = worker_counts(meta)
-    if not counts:
+    known = [c for c in counts if c is not None]
+    if not known:
         return ("The store does not say how many workers ran at once (a run made before that was recorded); "
                 "workers that share cores slow each other's solves.")
     cores = (meta.get("machine") or {}).get("cpu_count")
-    runs = "this run" if len(counts) == 1 else f"this run and its {len(counts) - 1} resume(s)"
+    resumes = len(counts) - 1
+    runs = "this run" + (f" and its {resumes} resume{'s' if resumes > 1 else ''}" if resumes else "")
+    if len(known) < len(counts):
+        runs += "; ? = not recorded"
     dask = "dask" in [meta.get("backend")] + [r.get("backend") for r in meta.get("resumes") or []]
     on = " on the Dask cluster's machines" if dask else (f" on a {cores}-core machine" if cores else "")
-    text = f"Timed with {' / '.join(str(c) for c in counts)} worker process(es) at once ({runs}){on}."
-    if max(counts) > 1:
+    noun = "worker process" if known == [1] * len(known) else "worker processes"
+    text = f"Timed with {worker_text(counts)} {noun} at once ({runs}){on}."
+    if max(known) > 1:
         text += (" Workers that share the cores slow each other's solves, so these times are those of a loaded "
                  "machine: `cilqg bench --replans` times replans alone, and a `--jobs 1` campaign times the same "
                  "episodes with one worker.")
@@ -504,7 +509,7 @@ def section_params(doc, meta, data, store_file, run_dir):
         ("dt [s]", meta.get("dt", "—")),
         ("state constraints", ", ".join(constraint_names(meta, data[0].a["state_viol"].shape[2])) or "—"),
         ("recording policy (--log)", meta.get("log_policy", "—")),
-        ("workers at once", " / ".join(str(c) for c in worker_counts(meta)) or "— (not recorded)"),
+        ("workers at once (run / each resume)", worker_text(worker_counts(meta)).replace("?", "not recorded")),
         ("machine", _machine(meta.get("machine"))),
         ("created", meta.get("created", "—")),
         ("command line", f"`{_argv(meta.get('argv'))}`"),

@@ -19,14 +19,14 @@ Per (scenario, method) row, from the store alone (the scenario is rebuilt from i
   ``e_k`` the true state's error to the reference point at its own projection (the first row of
   the planner's reference, `Scenario.reference_states`) and ``Q`` its first-step weight;
 * the solve times (mean and p95 of every replan) and how many workers ran at once while they were taken
-  (``workers``: the run's, then each resume's, `store.worker_counts`).
+  (``workers``: the run's, then each resume's, None where not stored; `store.worker_counts`).
 """
 import numpy as np
 
 from scenarios.scenario import Scenario
 
 from .stats import arrays_summary
-from .store import Store, worker_counts
+from .store import Store, worker_counts, worker_text
 
 __all__ = ["compare_runs", "final_arclength", "passed_obstacles", "closed_loop_cost", "format_comparison"]
 
@@ -159,5 +159,5 @@ def format_comparison(rows):
             _pct(r["passed"], 1), "-" if t is None else ("> limit" if not np.isfinite(t) else f"{t:.1f} s"),
             "-" if r["progress_speed_mean"] is None else f"{r['progress_speed_mean']:.2f} m/s",
             "-" if r["tracking_cost_mean"] is None else f"{r['tracking_cost_mean']:.1f}",
-            f"{r['solve_ms_mean']:.2f} / {r['solve_ms_p95']:.2f} ({'/'.join(map(str, r['workers'])) or '-'}) |"]))
+            f"{r['solve_ms_mean']:.2f} / {r['solve_ms_p95']:.2f} ({worker_text(r['workers'])}) |"]))
     return "\n".join(lines)

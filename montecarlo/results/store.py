@@ -107,10 +107,15 @@ def has_store(path):
 
 def worker_counts(meta):
     """How many workers ran at once, as stored for the run and then for each resume (the solve times
-    depend on it: workers that share cores slow each other's solves); a run or resume made before
-    that was stored is left out."""
-    return [w for w in [meta.get("workers")] + [r.get("workers") for r in meta.get("resumes") or []]
-            if w is not None]
+    depend on it: workers that share cores slow each other's solves); None for a run or resume made
+    before that was stored."""
+    return [meta.get("workers")] + [r.get("workers") for r in meta.get("resumes") or []]
+
+
+def worker_text(counts):
+    """`worker_counts` as ``2 / 1``, one number if they are all the same, ``?`` where not stored."""
+    shown = ["?" if c is None else str(c) for c in counts]
+    return shown[0] if len(set(shown)) == 1 else " / ".join(shown)
 
 
 def error_line(error, fallback="error"):
