@@ -335,7 +335,7 @@ def test_the_expected_violations_table_comes_from_the_stored_predictions(campaig
 
 
 def test_the_solve_times_say_how_many_workers_ran_at_once():
-    from montecarlo.reporting.sections import _timed_with
+    from montecarlo.reporting.document import timed_with_text as _timed_with
     two = {"workers": 2, "backend": "loky", "machine": {"cpu_count": 2},
            "resumes": [{"workers": 1, "backend": "loky"}]}
     text = _timed_with(two)

@@ -1,15 +1,17 @@
 """The report's document model (`Doc`: blocks rendered as Markdown or as one self-contained HTML page)
 and the formatting of its cells (`fmt_num`, `fmt_band`, `fmt_rate`, `verdict_text`, and which
-stopping rule produced a verdict: `stopping_text`, `decided_text`, `undersampled_text`)."""
+stopping rule produced a verdict: `stopping_text`, `decided_text`, `undersampled_text`; how many
+workers ran at once while the solves were timed: `timed_with_text`)."""
 import html as _html
 import re
 
 import numpy as np
 
 from ..results.sequential import UNTIL_SETTLED
+from ..results.store import worker_counts, worker_text
 
 __all__ = ["Doc", "fmt_num", "fmt_band", "fmt_rate", "verdict_text", "is_sequential", "stopping_text",
-           "decided_text", "undersampled_text"]
+           "decided_text", "undersampled_text", "timed_with_text"]
 
 
 # ============================================================================ cells
@@ -75,6 +77,29 @@ def undersampled_text(s):
     if u == m:
         return f"all {m}"
     return f"{u} of {m}" + (f" (steps k ≥ {k})" if u and k is not None else "")
+
+
+def timed_with_text(meta):
+    """The sentence that says under how many concurrent workers the solve times were taken."""
+    counts = worker_counts(meta)
+    known = [c for c in counts if c is not None]
+    if not known:
+        return ("The store does not say how many workers ran at once (a run made before that was recorded); "
+                "workers that share cores slow each other's solves.")
+    cores = (meta.get("machine") or {}).get("cpu_count")
+    resumes = len(counts) - 1
+    runs = "this run" + (f" and its {resumes} resume{'s' if resumes > 1 else ''}" if resumes else "")
+    if len(known) < len(counts):
+        runs += "; ? = not recorded"
+    dask = "dask" in [meta.get("backend")] + [r.get("backend") for r in meta.get("resumes") or []]
+    on = " on the Dask cluster's machines" if dask else (f" on a {cores}-core machine" if cores else "")
+    noun = "worker process" if known == [1] * len(known) else "worker processes"
+    text = f"Timed with {worker_text(counts)} {noun} at once ({runs}){on}."
+    if max(known) > 1:
+        text += (" Workers that share the cores slow each other's solves, so these times are those of a loaded "
+                 "machine: `cilqg bench --replans` times replans alone, and a `--jobs 1` campaign times the same "
+                 "episodes with one worker.")
+    return text
 
 
 # ============================================================================ document

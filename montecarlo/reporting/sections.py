@@ -19,8 +19,8 @@ from ..results.stats import PLAN_STARTS, nees_band, start_mix
 from ..results.store import worker_counts, worker_text
 from .data import constraint_names, sequential_state
 from .derived import cold_solves, per_step_band, progress, solve_values
-from .document import (decided_text, fmt_band, fmt_num, fmt_rate, is_sequential, stopping_text, undersampled_text,
-                       verdict_text)
+from .document import (decided_text, fmt_band, fmt_num, fmt_rate, is_sequential, stopping_text, timed_with_text,
+                       undersampled_text, verdict_text)
 from .fan import MAX_FAN_PATHS
 from .paper import PAPER_TABLE_I
 
@@ -268,7 +268,7 @@ def section_solve(doc, meta, data, rel):
         doc.p("**Outliers** — " + "; ".join(outliers) + ". A first replan this slow is most likely kernel loading "
               "or compilation in a fresh worker process (a solve time, not a planner property); the mean and max "
               "above include it, the percentiles hardly.")
-    doc.p(_timed_with(meta))
+    doc.p(timed_with_text(meta))
     if paper is not None:
         doc.p(f"The paper's Table I value for `{meta.get('scenario_name')}` is CILQG in C++ on a 3.1 GHz i9-9900 "
               "(another machine), for cold solves from the initial belief; the campaign's replans are Python/numba, "
@@ -277,29 +277,6 @@ def section_solve(doc, meta, data, rel):
     else:
         doc.p(f"The paper's Table I has no value for scenario `{meta.get('scenario_name')}` "
               f"(it lists {', '.join(PAPER_TABLE_I)}).")
-
-
-def _timed_with(meta):
-    """The sentence that says under how many concurrent workers the solve times were taken."""
-    counts = worker_counts(meta)
-    known = [c for c in counts if c is not None]
-    if not known:
-        return ("The store does not say how many workers ran at once (a run made before that was recorded); "
-                "workers that share cores slow each other's solves.")
-    cores = (meta.get("machine") or {}).get("cpu_count")
-    resumes = len(counts) - 1
-    runs = "this run" + (f" and its {resumes} resume{'s' if resumes > 1 else ''}" if resumes else "")
-    if len(known) < len(counts):
-        runs += "; ? = not recorded"
-    dask = "dask" in [meta.get("backend")] + [r.get("backend") for r in meta.get("resumes") or []]
-    on = " on the Dask cluster's machines" if dask else (f" on a {cores}-core machine" if cores else "")
-    noun = "worker process" if known == [1] * len(known) else "worker processes"
-    text = f"Timed with {worker_text(counts)} {noun} at once ({runs}){on}."
-    if max(known) > 1:
-        text += (" Workers that share the cores slow each other's solves, so these times are those of a loaded "
-                 "machine: `cilqg bench --replans` times replans alone, and a `--jobs 1` campaign times the same "
-                 "episodes with one worker.")
-    return text
 
 
 def section_iterations(doc, data, rel):
