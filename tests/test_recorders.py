@@ -360,6 +360,38 @@ def count_near(img, rgb, tol=12):
     return int(np.sum(np.all(np.abs(img - np.array(rgb)) <= tol, axis=-1)))
 
 
+def test_scene_share_counts_the_scenes_colours_only(tmp_path):
+    from PIL import Image
+    from montecarlo.recording.viewer import SCENE_MIN_SHARE, scene_share
+    img = np.full((100, 200, 3), 13, np.uint8)            # the viewer's dark background
+    img[:10, :] = (130, 130, 130)                          # its grey panels (and the reference's grey): not counted
+    img[50:55, 10:30] = scene_mod.OBSTACLE_RGB             # 100 obstacle pixels
+    img[60:62, 10:30] = np.array(scene_mod.PLAN_RGB) + 10  # 40 plan pixels, within the tolerance
+    Image.fromarray(img).save(tmp_path / "s.png")
+    assert scene_share(tmp_path / "s.png") == pytest.approx(140 / 20000)
+    img[50:62] = 13
+    Image.fromarray(img).save(tmp_path / "s.png")
+    assert scene_share(tmp_path / "s.png") == 0.0 < SCENE_MIN_SHARE
+
+
+@pytest.mark.viewer
+@pytest.mark.parametrize("shares, renders", [([0.0, 0.0, 0.3], 3), ([0.0, 0.2, 0.0], 2), ([0.0] * 5, 3)])
+def test_a_screenshot_without_the_scene_is_taken_again(written, tmp_path, monkeypatch, shares, renders):
+    from montecarlo.recording import viewer
+    seen = iter(shares)
+    calls = []
+    monkeypatch.setattr(viewer, "scene_share", lambda png: calls.append(png) or next(seen))
+    png = tmp_path / "episode.png"
+    if not vulkan_icd_files():   # no render to judge
+        with pytest.raises(ScreenshotUnavailable):
+            screenshot(written[1]["rrd"], png, timeout=60)
+        assert calls == [] and not png.exists()
+        return
+    assert screenshot(written[1]["rrd"], png, timeout=120) == png and png.is_file()
+    assert len(calls) == renders   # each render was judged; the first with the scene drawn ends it
+    assert not (tmp_path / "episode.part.png").exists()
+
+
 @pytest.mark.viewer
 def test_screenshot(written, tmp_path):
     rrd = written[1]["rrd"]

@@ -27,6 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from . import scene
 from .focus import focused_copy
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
@@ -183,7 +184,8 @@ def screenshot(rrd_path, png_path, timeout=60, size="1600x900", check_icd=True, 
     Raises `ScreenshotUnavailable` (one-line reason) when the binary is missing, no Vulkan device
     exists, the recording cannot be focused, or the viewer fails or does not finish within
     ``timeout`` seconds (its whole process group is killed).  ``size`` is in logical points; the PNG
-    has the viewer's pixels per point.
+    has the viewer's pixels per point.  A screenshot that shows almost none of the scene's colours
+    (`scene_share`) is taken again, up to three times, and the one with most of them is kept.
     """
     rrd_path, png_path = Path(rrd_path), Path(png_path)
     if not rrd_path.is_file():
@@ -200,6 +202,27 @@ def screenshot(rrd_path, png_path, timeout=60, size="1600x900", check_icd=True, 
         return _render(focused, png_path, timeout, size, check_icd)
 
 
+#: Colours only the scene draws (`scene`: obstacles, margins, plan, moving obstacles, a collision), not the
+#: viewer's own panels.  A screenshot with fewer than `SCENE_MIN_SHARE` of its pixels in them was taken
+#: before the viewer had drawn the recording (seen once in the test suite: 396 obstacle pixels where 24,902 are
+#: usual), and is taken again, up to three times in all; the one with most scene pixels is kept.
+SCENE_RGB = (scene.OBSTACLE_RGB, scene.MARGIN_RGB, scene.PLAN_RGB, scene.PLAN_ELLIPSE_RGB, scene.MOVING_RGB,
+             scene.MOVING_PRED_RGB, scene.COLLISION_RGB)
+SCENE_MIN_SHARE = 5e-4
+SCENE_RGB_TOL = 12
+
+
+def scene_share(png_path):
+    """The share of ``png_path``'s pixels within `SCENE_RGB_TOL` of a colour of `SCENE_RGB`."""
+    import numpy as np
+    from PIL import Image
+    img = np.asarray(Image.open(png_path).convert("RGB")).astype(np.int16)
+    hit = np.zeros(img.shape[:2], dtype=bool)
+    for rgb in SCENE_RGB:
+        hit |= np.all(np.abs(img - np.array(rgb, dtype=np.int16)) <= SCENE_RGB_TOL, axis=-1)
+    return float(hit.mean())
+
+
 def _render(rrd_path, png_path, timeout, size, check_icd):
     """`screenshot` of the recording file ``rrd_path`` as it is."""
     binary = rerun_binary()
@@ -213,7 +236,7 @@ def _render(rrd_path, png_path, timeout, size, check_icd):
     tmp = png_path.with_name(png_path.stem + ".part.png")
     env = _viewer_env()
     deadline = time.monotonic() + timeout
-    attempts = 0
+    attempts, best = 0, -1.0
     while True:
         attempts += 1
         # the recording goes in on stdin ("-"): a file path would be registered with the viewer's
@@ -238,9 +261,17 @@ def _render(rrd_path, png_path, timeout, size, check_icd):
             log.seek(0)
             output = log.read().decode(errors="replace")
         if rc == 0 and tmp.is_file() and tmp.stat().st_size > 0:
-            os.replace(tmp, png_path)
-            return png_path
+            share = scene_share(tmp)
+            if share > best:
+                os.replace(tmp, png_path)
+                best = share
+            tmp.unlink(missing_ok=True)
+            if best >= SCENE_MIN_SHARE or attempts >= 3 or time.monotonic() >= deadline:
+                return png_path
+            continue  # drawn before the recording was: once more
         tmp.unlink(missing_ok=True)
+        if best >= 0.0:  # a later attempt failed: keep the screenshot an earlier one took
+            return png_path
         if "Address already in use" in output and attempts < 3 and time.monotonic() < deadline:
             continue  # the free port was taken in between
         raise ScreenshotUnavailable(_failure_reason(output, rc))
