@@ -365,8 +365,9 @@ def test_scene_share_counts_the_scenes_colours_only(tmp_path):
     from montecarlo.recording.viewer import SCENE_MIN_SHARE, scene_share
     img = np.full((100, 200, 3), 13, np.uint8)            # the viewer's dark background
     img[:10, :] = (130, 130, 130)                          # its grey panels (and the reference's grey): not counted
-    img[50:55, 10:30] = scene_mod.OBSTACLE_RGB             # 100 obstacle pixels
+    img[50:55, 10:30] = scene_mod.OBSTACLE_RGB             # 100 obstacle pixels in the scene (left 3/5)
     img[60:62, 10:30] = np.array(scene_mod.PLAN_RGB) + 10  # 40 plan pixels, within the tolerance
+    img[70:80, 130:190] = scene_mod.PLAN_RGB               # a plot's line in the same colour: not the scene
     Image.fromarray(img).save(tmp_path / "s.png")
     assert scene_share(tmp_path / "s.png") == pytest.approx(140 / 20000)
     img[50:62] = 13

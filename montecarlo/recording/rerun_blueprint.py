@@ -20,6 +20,8 @@ __all__ = ["rerun_blueprint", "save_with_blueprint", "stream_with_blueprint", "c
 # frames per step when the cursor is held at one step: any jump beyond the one-step loop lands back
 # on it, so the first frame already shows that step
 FOCUS_FPS = 1e6
+#: The scene and the plots side by side, in these shares of the width (the scene on the left).
+COLUMN_SHARES = (3, 2)
 
 
 def _visual_bounds(x_range, y_range):
@@ -56,7 +58,7 @@ def rerun_blueprint(x_range, y_range, step=None):
         rrb.TimeSeriesView(name="solve [ms]", origin="metrics", contents=["metrics/solve_ms"]),
         name="metrics")
     return rrb.Blueprint(
-        rrb.Horizontal(scene, metrics, column_shares=[3, 2]),
+        rrb.Horizontal(scene, metrics, column_shares=list(COLUMN_SHARES)),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         _time_panel(step),

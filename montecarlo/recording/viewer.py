@@ -29,6 +29,7 @@ from pathlib import Path
 
 from . import scene
 from .focus import focused_copy
+from .rerun_blueprint import COLUMN_SHARES
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 # added to RUST_LOG for the headless viewer: the software-rasterizer warnings (which the viewer also
@@ -202,25 +203,30 @@ def screenshot(rrd_path, png_path, timeout=60, size="1600x900", check_icd=True, 
         return _render(focused, png_path, timeout, size, check_icd)
 
 
-#: Colours only the scene draws (`scene`: obstacles, margins, plan, moving obstacles, a collision), not the
-#: viewer's own panels.  A screenshot with fewer than `SCENE_MIN_SHARE` of its pixels in them was taken
-#: before the viewer had drawn the recording (seen once in the test suite: 396 obstacle pixels where 24,902 are
-#: usual), and is taken again, up to three times in all; the one with most scene pixels is kept.
+#: Colours the scene draws (`scene`: obstacles, margins, plan, moving obstacles, a collision).  Counted in
+#: the scene's panel alone (the left `rerun_blueprint.COLUMN_SHARES` of the width; the plots beside it use
+#: some of them too), a screenshot with fewer than `SCENE_MIN_SHARE` of the image's pixels in them was
+#: taken before the viewer had drawn the scene (seen once in the test suite: 396 obstacle pixels where
+#: 24,902 are usual; a dynamic episode's whole scene has about 1,700 at 2 pixels per point), and is taken
+#: again, up to three times in all; the one with most scene pixels is kept.
 SCENE_RGB = (scene.OBSTACLE_RGB, scene.MARGIN_RGB, scene.PLAN_RGB, scene.PLAN_ELLIPSE_RGB, scene.MOVING_RGB,
              scene.MOVING_PRED_RGB, scene.COLLISION_RGB)
-SCENE_MIN_SHARE = 5e-4
+SCENE_MIN_SHARE = 1e-4
 SCENE_RGB_TOL = 12
 
 
 def scene_share(png_path):
-    """The share of ``png_path``'s pixels within `SCENE_RGB_TOL` of a colour of `SCENE_RGB`."""
+    """The share of ``png_path``'s pixels that lie in the scene's panel and within `SCENE_RGB_TOL` of a
+    colour of `SCENE_RGB`."""
     import numpy as np
     from PIL import Image
     img = np.asarray(Image.open(png_path).convert("RGB")).astype(np.int16)
-    hit = np.zeros(img.shape[:2], dtype=bool)
+    width = img.shape[1] * COLUMN_SHARES[0] // sum(COLUMN_SHARES)
+    panel = img[:, :width]
+    hit = np.zeros(panel.shape[:2], dtype=bool)
     for rgb in SCENE_RGB:
-        hit |= np.all(np.abs(img - np.array(rgb, dtype=np.int16)) <= SCENE_RGB_TOL, axis=-1)
-    return float(hit.mean())
+        hit |= np.all(np.abs(panel - np.array(rgb, dtype=np.int16)) <= SCENE_RGB_TOL, axis=-1)
+    return float(hit.sum()) / (img.shape[0] * img.shape[1])
 
 
 def _render(rrd_path, png_path, timeout, size, check_icd):
