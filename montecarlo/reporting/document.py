@@ -8,7 +8,7 @@ import re
 import numpy as np
 
 from ..results.sequential import UNTIL_SETTLED
-from ..results.store import worker_counts, worker_text
+from ..results.store import run_values, worker_counts, worker_text
 
 __all__ = ["Doc", "fmt_num", "fmt_band", "fmt_rate", "verdict_text", "is_sequential", "stopping_text",
            "decided_text", "undersampled_text", "timed_with_text"]
@@ -91,11 +91,11 @@ def timed_with_text(meta):
     runs = "this run" + (f" and its {resumes} resume{'s' if resumes > 1 else ''}" if resumes else "")
     if len(known) < len(counts):
         runs += "; ? = not recorded"
-    dask = "dask" in [meta.get("backend")] + [r.get("backend") for r in meta.get("resumes") or []]
+    dask = "dask" in run_values(meta, "backend")
     on = " on the Dask cluster's machines" if dask else (f" on a {cores}-core machine" if cores else "")
-    noun = "worker process" if known == [1] * len(known) else "worker processes"
-    text = f"Timed with {worker_text(counts)} {noun} at once ({runs}){on}."
-    if max(known) > 1:
+    shared = max(known) > 1
+    text = f"Timed with {worker_text(counts)} worker process{'es' if shared else ''} at once ({runs}){on}."
+    if shared:
         text += (" Workers that share the cores slow each other's solves, so these times are those of a loaded "
                  "machine: `cilqg bench --replans` times replans alone, and a `--jobs 1` campaign times the same "
                  "episodes with one worker.")

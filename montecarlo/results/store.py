@@ -105,11 +105,15 @@ def has_store(path):
     return store_path(path).is_file()
 
 
+def run_values(meta, key):
+    """``meta[key]`` of the run, then of each of its resumes (None where one did not store it)."""
+    return [meta.get(key)] + [r.get(key) for r in meta.get("resumes") or []]
+
+
 def worker_counts(meta):
-    """How many workers ran at once, as stored for the run and then for each resume (the solve times
-    depend on it: workers that share cores slow each other's solves); None for a run or resume made
-    before that was stored."""
-    return [meta.get("workers")] + [r.get("workers") for r in meta.get("resumes") or []]
+    """How many workers ran at once, for the run and then for each resume (the solve times depend on
+    it: workers that share cores slow each other's solves); None for one made before that was stored."""
+    return run_values(meta, "workers")
 
 
 def worker_text(counts):
