@@ -47,6 +47,7 @@ __all__ = ["INSTALL_HINT", "OracleUnavailable", "OracleResult", "available", "so
            "casadi_dynamics", "casadi_belief_step", "own_covariance", "own_max_constraint", "active_features"]
 
 INSTALL_HINT = "install the oracle extra: pip install -e '.[oracle]'"
+GAP_FLOOR = 1e-6  # an oracle cost at or below this gives no relative gap (`OracleResult.gap`)
 
 _TRIU = [(i, j) for i in range(NX) for j in range(i, NX)]  # packing order of a symmetric 4x4
 NS = len(_TRIU)                                              # 10
@@ -212,8 +213,15 @@ class OracleResult:
 
     @property
     def gap(self):
-        """How much higher the start plan's cost is than the oracle's, relative to the oracle's."""
-        return (self.start_cost - self.cost) / self.cost
+        """How much higher the start plan's cost is than the oracle's, relative to the oracle's; NaN where
+        the oracle's cost is below `GAP_FLOOR` (a relative gap of two costs near 0 says nothing)."""
+        return (self.start_cost - self.cost) / self.cost if self.cost > GAP_FLOOR else float("nan")
+
+    @property
+    def settled(self):
+        """Whether the last NLP was built with the polygon features active at its solution (else its
+        solution answers a neighbouring problem, after ``rounds`` NLPs)."""
+        return self.features_changed == 0
 
 
 def _polygon_value(ca, px, py, verts, feature):

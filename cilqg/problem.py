@@ -193,6 +193,7 @@ class Plan:
     relaxation: float = 0.0   # status ``recovered``: the largest slack of its relaxed constraints [m] (notes N30)
     relaxed_steps: int = 0    # and the last step with a relaxed constraint
     refine_iterations: int = 0  # outer iterations of the belief-coupled refinement (0: not refined, notes N31)
+    not_refined: str = ""     # with SolverSettings.refine: why the plan was not refined (`not_refinable`), "" if it was
     start: str = ""           # the start the plan comes from (`PLAN_STARTS`): Algorithm 1's, before any recovery (N30)
 
     @property
@@ -353,7 +354,8 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     outer = sum(run[1].outer_iterations for run in runs)
     inner = sum(run[1].inner_iterations for run in runs)
     cost, barrier_cost, max_c, refined = r.cost, r.barrier_cost, r.max_constraint, 0
-    if problem.settings.refine and m.penalty == BARRIER and r.max_constraint < 0.0 and not relaxation:
+    not_refined = not_refinable(m, r.max_constraint, relaxation) if problem.settings.refine else ""
+    if problem.settings.refine and not not_refined:
         refined, more = run_refine(x0, X, U, Sigma, *common, settings[False])   # notes N31
         inner += more
         cost = plan_tracking_cost(X, U, *common[:3])
@@ -372,7 +374,18 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 backoffs=r.backoffs, final_backoff=r.final_backoff, profile=prof_dict,
                 blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs),
                 relaxation=relaxation, relaxed_steps=relaxed_steps,
-                refine_iterations=int(refined), start=start)
+                refine_iterations=int(refined), not_refined=not_refined, start=start)
+
+
+def not_refinable(method, max_constraint, relaxation):
+    """Why Algorithm 1's plan is not refined on the belief-coupled problem (notes N31), "" if it is: the
+    refinement keeps hard, strictly feasible constraints, so not a method's soft ones (GBSP) nor a plan
+    that misses its tightened constraints (``max_constraint >= 0``, or one recovered within a relaxation)."""
+    if method.penalty != BARRIER:
+        return f"{method.name}'s constraints are soft penalties"
+    if not max_constraint < 0.0 or relaxation:
+        return "the plan does not meet its tightened constraints"
+    return ""
 
 
 def closed_loop_covariance(problem, states, controls):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .errors import UsageError
 
-__all__ = ["atomic_write", "PartFile", "writable_folder", "writable_file"]
+__all__ = ["atomic_write", "PartFile", "writable_folder", "writable_file", "png_file"]
 
 
 @contextmanager
@@ -101,3 +101,13 @@ def writable_file(path, flag):
     if os.path.isdir(path):
         raise UsageError(f"{flag} {path}: is a folder, not a file")
     _accepts_files(os.path.dirname(os.path.abspath(path)), f"{flag} {path}")
+
+
+def png_file(path, flag):
+    """`UsageError` naming ``flag`` unless ``path`` names a PNG image that can be written: a name, ending
+    in ``.png`` (what is written is PNG data, whatever the name says), that `writable_file` accepts."""
+    if not path:
+        raise UsageError(f"{flag}: an empty file name (give FILE.png)")
+    if not path.lower().endswith(".png"):
+        raise UsageError(f"{flag} {path}: the picture is a PNG image, so its name must end in .png")
+    writable_file(path, flag)

@@ -28,7 +28,7 @@ float is expected (``dt = 1``), but not the other way round, and booleans are ne
     # actuator_cov = [[0.09, 0.0], [0.0, 0.0004]]   # ... or the full 2x2 Sigma_w
     measurement_std = [0.1, 0.1, 0.05, 0.02]        # -> Sigma_v = diag(std^2) (4x4)
     # measurement_cov = [[...], [...], [...], [...]]  # ... or the full 4x4 Sigma_v
-    measurement_floor = 1e-6         # >= 0, optional (default 1e-6)
+    measurement_floor = 1e-6         # > 0, optional (default 1e-6)
 
     [initial]                        # required: the initial belief N(mean, cov)
     mean = [0.0, 0.0, 6.0, 0.0]      # [px, py, v, theta]; v >= 0

@@ -13,7 +13,7 @@ from cilqg import model
 from cilqg.belief import COV_CLOSED, COV_OPEN, COV_PRIOR
 from cilqg.geometry import signed_distance
 from cilqg.ilqr import plan_tracking_cost
-from cilqg.oracle import (INSTALL_HINT, NS, _polygon_value, active_features, casadi_belief_step, casadi_dynamics,
+from cilqg.oracle import (GAP_FLOOR, INSTALL_HINT, NS, _polygon_value, active_features, casadi_belief_step, casadi_dynamics,
                           own_covariance, own_max_constraint, pack, solve_oracle)
 from cilqg.problem import solve, state_margins
 from montecarlo import cli
@@ -150,13 +150,17 @@ def test_optimality_prints_a_row_per_scenario_and_method(scenario_file, capsys):
     assert [r["method"] for r in rows] == ["cilqr", "cilqg"]
     for r in rows:
         assert r["ipopt_success"] and r["holds"]
-        assert r["gap_pct"] == pytest.approx(100 * (r["plan_cost"] - r["oracle_cost"]) / r["oracle_cost"])
+        if r["oracle_cost"] > GAP_FLOOR:
+            assert r["gap_pct"] == pytest.approx(100 * (r["plan_cost"] - r["oracle_cost"]) / r["oracle_cost"])
+        else:  # a relative gap of two costs near 0 says nothing (it printed +8e15 %)
+            assert r["gap_pct"] is None
         assert r["oracle_kkt_stationarity"] < 1e-6 <= r["plan_kkt_stationarity"]
     rc, out, _ = run_cli(["optimality", scenario_file, "--methods", "cilqr"], capsys)
     assert rc == 0
     table = out.splitlines()
     assert table[2].split()[:3] == ["scenario", "method", "plan"]
-    assert table[3].split()[1] == "cilqr" and len(table) == 4
+    assert table[3].split()[1] == "cilqr" and table[3].split()[6] == "-" and len(table) == 5
+    assert table[4].startswith("(gap -: the oracle's cost is 1e-06 or less")
 
 
 @pytest.mark.parametrize("argv, expected", [

@@ -358,7 +358,8 @@ def test_interrupted_campaign_continues_from_its_stored_looks(hopeless_scenario,
     monkeypatch.setattr(driver, "run_campaign", interrupted)
     with pytest.raises(KeyboardInterrupt):
         run_until_settled(hopeless_scenario, "cilqr", max_episodes=8, batch=4, jobs=1, out=out, progress=False)
-    assert "--until-settled" in capsys.readouterr().err
+    hints = [line for line in capsys.readouterr().err.splitlines() if "resume with:" in line]
+    assert len(hints) == 1 and f"--resume --out {out}" in hints[0]  # a plain --resume continues the test
     with Store(out) as st:
         assert [h["n"] for h in st.run_meta()[KEY]["methods"]["cilqr"]["history"]] == [4]
     monkeypatch.setattr(driver, "run_campaign", real)

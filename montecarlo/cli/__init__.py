@@ -8,12 +8,27 @@ and ends in one line on stderr and exit status 2, with nothing half-written.
 import argparse
 import signal
 import sys
+import threading
 
-from cilqg.interrupts import handling
-from scenarios.loader import ScenarioError
 
-from ..errors import UsageError
-from . import figures, optimality, planning, replay, report, timing, validate
+def _interrupted_while_loading(signum, frame):
+    """Ctrl-C while the command line loads (numpy, numba, the planner): one line and exit status 130."""
+    print("cilqg: interrupted", file=sys.stderr)
+    raise SystemExit(130)
+
+
+_LOADING = threading.current_thread() is threading.main_thread()  # only there can a handler be set
+_previous_handler = signal.signal(signal.SIGINT, _interrupted_while_loading) if _LOADING else None
+
+from cilqg.interrupts import handling  # noqa: E402 (after the handler: these imports take seconds)
+from scenarios.loader import ScenarioError  # noqa: E402
+
+from .. import package_version  # noqa: E402
+from ..errors import UsageError  # noqa: E402
+from . import figures, optimality, planning, replay, report, timing, validate  # noqa: E402
+
+if _LOADING:
+    signal.signal(signal.SIGINT, _previous_handler)
 
 #: name -> (adapter module, help); each module has ``add_<name>_arguments(p)`` and ``run_<name>(args)``.
 SUBCOMMANDS = {
@@ -46,6 +61,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser():
     parser = _Parser(prog=PROG, description="Chance-constrained belief-space planning (CILQG) "
                                             "and its closed-loop Monte Carlo validation.")
+    parser.add_argument("--version", action="version", version=f"{PROG} {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
     parser.commands = {}  # name -> its parser
     for name, (module, help_text) in SUBCOMMANDS.items():

@@ -1,13 +1,14 @@
 """``cilqg optimality``: each plan next to the IPOPT optimum of its method's problem from it."""
-import json
+import numpy as np
 
-from cilqg.oracle import INSTALL_HINT, available
+from cilqg.oracle import GAP_FLOOR, INSTALL_HINT, available
 from scenarios.loader import builtin_names, load
 
 from ..errors import UsageError
 from ..names import method_names
 from .planning import REFINE_HELP
 from ..reporting.optimality import HOLDS_TOL, optimality
+from .jsonout import json_text
 
 DEFAULT_METHODS = "cilqg,cilqr"
 
@@ -29,7 +30,7 @@ def run_optimality(args):
         raise UsageError(INSTALL_HINT)
     rows = [optimality(sc, m) for sc in scenarios for m in methods]
     if args.json:
-        print(json.dumps(rows, indent=1))
+        print(json_text(rows, indent=1))
         return 0
     print("gap: the plan's tracking cost over the oracle's (IPOPT from the plan); max c: the largest tightened "
           "constraint of a plan under its own belief, by Algorithms 2-3")
@@ -38,8 +39,14 @@ def run_optimality(args):
     print(f"{'scenario':15s} {'method':11s} {'plan cost':>9s} {'max c':>9s} {'kkt':>8s} {'oracle':>9s} {'gap':>8s}"
           f" {'max c':>9s} {'kkt':>8s} {'holds':>5s}  IPOPT status (iterations)")
     for r in rows:
+        gap = f"{r['gap_pct']:+7.2f}%" if np.isfinite(r["gap_pct"]) else f"{'-':>8s}"
+        unsettled = "" if r["settled"] else f"; active edges unsettled after {r['nlp_solves']} NLPs"
         print(f"{r['scenario']:15s} {r['method']:11s} {r['plan_cost']:9.3f} {r['plan_max_constraint']:+9.1e} "
-              f"{r['plan_kkt_stationarity']:8.1e} {r['oracle_cost']:9.3f} {r['gap_pct']:+7.2f}% "
+              f"{r['plan_kkt_stationarity']:8.1e} {r['oracle_cost']:9.3f} {gap} "
               f"{r['oracle_max_constraint']:+9.1e} {r['oracle_kkt_stationarity']:8.1e} "
-              f"{'yes' if r['holds'] else 'NO':>5s}  {r['ipopt_status']} ({r['ipopt_iterations']})")
+              f"{'yes' if r['holds'] else 'NO':>5s}  {r['ipopt_status']} ({r['ipopt_iterations']}){unsettled}")
+    if any(not np.isfinite(r["gap_pct"]) for r in rows):
+        print(f"(gap -: the oracle's cost is {GAP_FLOOR:g} or less, where a relative gap says nothing)")
+    if any(r["refine_iterations"] for r in rows):
+        print("(plans refined on the belief-coupled problem first, --refine)")
     return 0

@@ -1,15 +1,15 @@
 """``cilqg scenarios``, ``cilqg check FILE`` and ``cilqg plan SCENARIO``."""
-import json
 
 import numpy as np
 
 from cilqg.problem import METHODS
 from scenarios.loader import builtin_names, load
 
-from ..errors import UsageError
 from ..names import method_names
 from ..reporting.planning import plan_summary, plot_plan
-from ..files import writable_file
+from ..files import png_file
+from ..words import counted
+from .jsonout import json_text
 
 REFINE_HELP = "refine each plan on the belief-coupled problem (cilqg.refine, notes N31): a local optimum, slower"
 
@@ -26,7 +26,7 @@ def run_scenarios(args):
         rows.append({"name": name, "description": sc.description, "path": sc.source,
                      "obstacles": len(sc.obstacles), "moving_obstacles": len(sc.moving_obstacles)})
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(json_text(rows, indent=2))
     else:
         for r in rows:
             print(f"{r['name']:15s} {r['description']}")
@@ -40,8 +40,8 @@ def add_check_arguments(p):
 
 def run_check(args):
     sc = load(args.file)
-    print(f"{sc.source}: ok ({sc.name}: {len(sc.obstacles)} static and {len(sc.moving_obstacles)} moving "
-          f"obstacles, N={sc.horizon}, dt={sc.dt}, p={sc.p})")
+    print(f"{sc.source}: ok ({sc.name}: {counted(len(sc.obstacles), 'static obstacle')} and "
+          f"{counted(len(sc.moving_obstacles), 'moving obstacle')}, N={sc.horizon}, dt={sc.dt}, p={sc.p})")
     return 0
 
 
@@ -56,29 +56,34 @@ def add_plan_arguments(p):
 
 def run_plan(args):
     (method,) = method_names(args.method, flag="--method", allow_many=False)
-    if args.plot:
-        if not args.plot.lower().endswith(".png"):
-            raise UsageError(f"--plot {args.plot}: the plot is a PNG image, so its name must end in .png")
-        writable_file(args.plot, "--plot")   # before the solve
+    if args.plot is not None:
+        png_file(args.plot, "--plot")   # before the solve
     sc = load(args.scenario)
     if args.refine:
         sc = sc.refined()
     problem, plan, out = plan_summary(sc, method)
-    if args.plot:
+    if args.plot is not None:
         plot_plan(sc, problem, {method: plan}, args.plot)
     if args.json:
-        print(json.dumps(out))
+        print(json_text(out))
         return 0
     v = np.asarray(out["states"])[:, 2]
-    stopped = f", stops before it gets past {plan.blocked_by}" if plan.blocked else ""
     refined = f", refined in {plan.refine_iterations} iterations" if plan.refine_iterations else ""
-    print(f"{sc.name} / {method}: {plan.status}{stopped}{refined} in {plan.solve_ms:.2f} ms "
-          f"({plan.outer_iterations} outer, {plan.inner_iterations} inner iterations), tracking cost {plan.cost:.3f} "
-          f"(+ barrier {plan.barrier_cost:.3f})")
-    print(f"  chance_margin  {out['chance_margin']:+.4f}  (<= 0: every state chance constraint holds as planned)")
+    print(f"{sc.name} / {method}: {plan.status} in {plan.solve_ms:.2f} ms "
+          f"({plan.outer_iterations} outer, {plan.inner_iterations} inner iterations{refined}), tracking cost "
+          f"{plan.cost:.3f} (+ barrier {plan.barrier_cost:.3f})")
+    if plan.blocked:
+        print(f"  the plan stops before it gets past {plan.blocked_by}")
+    if plan.not_refined:
+        print(f"  not refined (--refine): {plan.not_refined}")
+    chance = out["chance_margin"]
+    if np.isfinite(chance):
+        print(f"  chance_margin  {chance:+.4f}  (<= 0: every state chance constraint holds as planned)")
+    else:
+        print("  chance_margin  -        (the scenario has no state chance constraint)")
     print(f"  control_margin {out['control_margin']:+.4f}  (<= 0: every control chance constraint holds)")
     print(f"  speed min/end  {v.min():.2f} / {v[-1]:.2f} m/s, final position "
           f"({out['states'][-1][0]:.1f}, {out['states'][-1][1]:.1f})")
-    if args.plot:
+    if args.plot is not None:
         print(f"  plot: {args.plot}")
     return 0

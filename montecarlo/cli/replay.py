@@ -5,9 +5,11 @@ from pathlib import Path
 from scenarios.loader import load
 
 from ..errors import UsageError
+from ..files import png_file
 from ..names import method_names
 from ..recording.catalog import recorded_episodes, rerecord
 from ..recording.viewer import ScreenshotUnavailable, open_viewer, screenshot
+from ..results.store import has_store
 from ..runs.importance import read_proposal
 from ..runs.rare import weighted_streams
 from ..warmup import warm_up
@@ -69,8 +71,16 @@ def add_replay_arguments(p):
 def run_replay(args):
     if args.method is not None:
         method_names(args.method, flag="--method", allow_many=False)
+    if args.screenshot is not None:
+        if args.print:
+            raise UsageError("--print and --screenshot: give one (--print only prints the recordings' paths)")
+        png_file(args.screenshot, "--screenshot")
     run_dir = Path(args.dir)
-    if not run_dir.is_dir():
+    if run_dir.is_file() and has_store(run_dir):  # a campaign's store file names its run directory
+        run_dir = run_dir.parent
+    elif run_dir.exists() and not run_dir.is_dir():
+        raise UsageError(f"{run_dir}: a file, not a run directory or a campaign store")
+    elif not run_dir.is_dir():
         raise UsageError(f"no such folder: {run_dir}")
     rows = recorded_episodes(run_dir, args.method)
     if args.episode is not None:
@@ -86,7 +96,7 @@ def run_replay(args):
         return 0
     if rrd is None:
         raise UsageError(f"{method} episode {index}: no .rrd recording (mcap: {mcap})")
-    if args.screenshot:
+    if args.screenshot is not None:
         try:
             screenshot(rrd, args.screenshot)
         except ScreenshotUnavailable as err:

@@ -1,6 +1,5 @@
 """``cilqg report DIR``: the validation report of a campaign, from its store; ``cilqg compare DIR...``:
 methods of several campaigns side by side."""
-import json
 import os
 
 from ..errors import UsageError
@@ -8,6 +7,7 @@ from ..reporting.data import stored_scenario
 from ..reporting.report import FORMATS, write_report
 from ..results.compare import compare_runs, format_comparison
 from ..results.store import has_store
+from .jsonout import json_text
 
 
 def add_report_arguments(p):
@@ -45,11 +45,13 @@ def run_compare(args):
     seen = {}
     for d in args.dirs:
         if not has_store(d):
-            raise UsageError(f"compare: {d}: no campaign store (campaign.sqlite) there")
+            what = "a file, not a run directory or a campaign store" if os.path.isfile(d) else \
+                "no campaign store (campaign.sqlite) there"
+            raise UsageError(f"compare: {d}: {what}")
         key = os.path.realpath(d)
         if key in seen:
             raise UsageError(f"compare: {d}: the same run directory as {seen[key]} (each run is compared once)")
         seen[key] = d
     rows = compare_runs(args.dirs, _scenario_of)
-    print(json.dumps(rows, indent=1) if args.json else format_comparison(rows))
+    print(json_text(rows, indent=1) if args.json else format_comparison(rows))
     return 0

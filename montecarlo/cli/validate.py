@@ -5,7 +5,6 @@ cluster without workers) or when not one episode of any method could be measured
 2 for a usage error, 130 on Ctrl-C and 143 on SIGTERM (both a clean stop that prints how to resume).
 """
 import functools
-import json
 import signal
 import sys
 
@@ -19,7 +18,8 @@ from ..results.weighted import ASYMPTOTIC
 from ..runs.backends import BACKENDS, WORKERS_LOST_GRACE_S
 from ..runs.campaign import DEFAULT_EPISODES, DEFAULT_SEED, MAX_EPISODES, run_campaign
 from ..runs.importance import ESTIMATORS, MIN_PILOT, check_estimator_name
-from ..runs.sequential import DEFAULT_BATCH, DEFAULT_MAX_EPISODES, run_until_settled
+from ..runs.sequential import DEFAULT_BATCH, DEFAULT_MAX_EPISODES, run_until_settled, stops_when_settled
+from .jsonout import json_text
 
 EXIT_SIGTERM = 128 + signal.SIGTERM
 
@@ -266,7 +266,13 @@ def _fixed_n(*args, **kwargs):
 
 
 def _campaign(args):
-    """`_fixed_n`, or with ``--until-settled`` `run_until_settled` with its flags bound."""
+    """`_fixed_n`, or with ``--until-settled`` `run_until_settled` with its flags bound; a ``--resume`` of
+    a run that stops when settled continues its test (`stops_when_settled`)."""
+    if args.resume and not args.until_settled and stops_when_settled(args.out):
+        if args.episodes is not None:
+            raise UsageError(f"--episodes: the run in {args.out!r} stops when its verdict is settled "
+                             "(--until-settled); resume it without --episodes (--max-episodes raises its limit)")
+        args.until_settled = True
     if args.until_settled:
         check_estimator_name(args.estimator)
         if args.estimator == "is" or args.pilot is not None:
@@ -286,15 +292,15 @@ def run_validate(args):
                            seed=args.seed, out=args.out, resume=args.resume, log=args.log, backend=args.backend,
                            scheduler=args.scheduler, on_workers_lost=args.on_workers_lost,
                            progress=not args.json, announce=True)
-    except Terminated:
-        return EXIT_SIGTERM
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (`Terminated`)
+        if not getattr(exc, "resume_hint_printed", False):  # stopped before its episodes began
+            print("cilqg: interrupted", file=sys.stderr)
+        return EXIT_SIGTERM if isinstance(exc, Terminated) else 130
     except CampaignAborted as exc:
         print(f"cilqg: error: {exc}", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps(res, allow_nan=False))
+        print(json_text(res))
     else:
         print(format_table(res))
         for line in _failure_lines(res["store"]):

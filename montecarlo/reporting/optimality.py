@@ -38,6 +38,7 @@ def optimality(scenario, method):
             "oracle_cost": r.cost, "gap_pct": 100.0 * r.gap, "oracle_max_constraint": r.max_constraint,
             "holds": bool(r.max_constraint <= HOLDS_TOL), "oracle_closed_loop_chance_margin": oracle_closed_chance,
             "ipopt_status": r.status, "ipopt_success": r.success, "ipopt_iterations": r.iterations,
-            "nlp_solves": r.solves, "features_changed": r.features_changed, "dynamics_defect": r.defect,
+            "nlp_solves": r.solves, "features_changed": r.features_changed, "settled": r.settled,
+            "dynamics_defect": r.defect,
             "oracle_seconds": r.seconds, "plan_kkt_stationarity": plan_kkt.stationarity,
             "oracle_kkt_stationarity": oracle_kkt.stationarity}

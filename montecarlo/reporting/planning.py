@@ -32,7 +32,7 @@ def plan_summary(scenario, method):
         "start": plan.start,
         "solve_ms": plan.solve_ms,
         "outer_iterations": plan.outer_iterations, "inner_iterations": plan.inner_iterations,
-        "refine_iterations": plan.refine_iterations, "cost": plan.cost, "barrier_cost": plan.barrier_cost,
+        "refine_iterations": plan.refine_iterations, "not_refined": plan.not_refined or None, "cost": plan.cost, "barrier_cost": plan.barrier_cost,
         "states": plan.states.tolist(), "controls": plan.controls.tolist(),
         "position_cov": plan.cov[:, :2, :2].tolist(),
         "closed_loop_position_cov": cov_closed[:, :2, :2].tolist(),

@@ -23,25 +23,30 @@ PHASES = tuple(n for n in PHASE_NAMES if n != "total")
 
 
 def bench(scenario, method, runs):
-    """``runs`` cold solves of ``scenario`` with ``method``: solve-time statistics [ms]."""
+    """``runs`` cold solves of ``scenario`` with ``method``: solve-time statistics [ms]; with the
+    scenario's ``refine``, how many plans were not refined and why (`cilqg.problem.not_refinable`)."""
     problem = scenario.problem()
     warm_up(problem, method)
-    ms, iters = [], []
+    ms, iters, not_refined = [], [], []
     for _ in range(runs):
         plan = solve(problem, method)
         ms.append(plan.solve_ms)
         iters.append(plan.inner_iterations)
+        not_refined += [plan.not_refined] if plan.not_refined else []
     ms = np.asarray(ms)
     return {"scenario": scenario.name, "method": method, "runs": runs, "mean_ms": float(ms.mean()),
             "std_ms": float(ms.std(ddof=1)) if runs > 1 else 0.0, "median_ms": float(np.median(ms)),
             "p95_ms": float(np.percentile(ms, 95)), "iterations": float(np.mean(iters)),
             "outer_iterations": plan.outer_iterations, "status": plan.status,
-            "refine": bool(problem.settings.refine)}
+            "refine": bool(problem.settings.refine), "not_refined": len(not_refined),
+            "not_refined_why": not_refined[0] if not_refined else None}
 
 
 def profile(scenario, method, runs):
-    """``runs`` profiled solves: the median time of each phase of Algorithm 1, next to the median of
-    ``runs`` unprofiled solves (what profiling itself costs)."""
+    """``runs`` profiled solves: the median time of each phase of Algorithm 1 and of the kernel's whole
+    run (``total_ms``, the phase timer's), next to the median and p95 of ``runs`` solves without the
+    timer (``unprofiled_*``: `Plan.solve_ms`, which also counts the Python around the kernel).  The
+    two medians are different measures: neither is the other plus the timer's cost."""
     problem = scenario.problem()
     first_call_s = warm_up(problem, method)
     plain = np.array([solve(problem, method).solve_ms for _ in range(runs)])

@@ -49,9 +49,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UsageError
 from ..records import EPISODE_OK
 
-__all__ = ["STORE_FILENAME", "RUN_KEYS", "Store", "store_path", "has_store", "error_line"]
+__all__ = ["STORE_FILENAME", "RUN_KEYS", "Store", "NotAStore", "store_path", "has_store", "error_line"]
 
 STORE_FILENAME = "campaign.sqlite"
 STORE_VERSION = 1
@@ -163,6 +164,14 @@ def _stack(blobs, width):
     return np.frombuffer(b"".join(blobs), dtype="<f8").reshape(len(blobs), width).astype(float)
 
 
+class NotAStore(UsageError, sqlite3.DatabaseError):
+    """The file a command was given as a campaign store is not one (not SQLite, or without its tables,
+    as while a campaign creates it): the user's mistake, and a database error to code that reads stores."""
+
+
+_STORE_TABLES = {"run", "episodes", "steps"}
+
+
 def _connect_readonly(path):
     """A read-only connection: ``mode=ro`` where the folder is writable (a live campaign's WAL is
     read) or where a ``-wal`` file holds committed episodes not yet copied into the main file (a
@@ -202,8 +211,17 @@ class Store:
             raise FileNotFoundError(f"no campaign store at {str(self.path)!r}")
         if create:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+        elif not self.readonly:  # nothing is written into a file that is not a store
+            with Store(self.path, readonly=True):
+                pass
         if self.readonly:
-            self._db = _connect_readonly(self.path)
+            try:
+                self._db = _connect_readonly(self.path)
+            except sqlite3.OperationalError:  # a store that cannot be read here (read-only media, a lock)
+                raise
+            except sqlite3.DatabaseError as exc:  # "file is not a database"
+                raise NotAStore(f"{str(self.path)!r} is not a readable campaign store ({exc})") from None
+            self._check_tables()
             return
         self._db = sqlite3.connect(str(self.path), isolation_level=None, timeout=30.0)
         self._db.execute("PRAGMA journal_mode=WAL")
@@ -213,6 +231,19 @@ class Store:
         for name, sql_type in _ADDED_STEP_COLUMNS:
             if columns and name not in columns:  # a store made before the column
                 self._db.execute(f"ALTER TABLE steps ADD COLUMN {name} {sql_type}")
+
+    def _check_tables(self):
+        """`NotAStore` unless the file is an SQLite database with a campaign store's tables."""
+        try:
+            tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        except sqlite3.DatabaseError as exc:
+            self.close()
+            raise NotAStore(f"{str(self.path)!r} is not a readable campaign store ({exc})") from None
+        missing = sorted(_STORE_TABLES - tables)
+        if missing:
+            self.close()
+            raise NotAStore(f"{str(self.path)!r} is not a campaign store (no table{'s' if len(missing) > 1 else ''} "
+                            f"{', '.join(missing)})")
 
     def _step_columns(self):
         return {r[1] for r in self._db.execute("PRAGMA table_info(steps)")}

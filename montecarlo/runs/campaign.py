@@ -47,7 +47,6 @@ rows in the worker unless the episode is recorded by the parent.
 import contextlib
 import datetime as _dt
 import hashlib
-import importlib.metadata
 import os
 import platform
 import shlex
@@ -59,6 +58,7 @@ import numpy as np
 from cilqg.problem import METHODS
 from scenarios.loader import builtin_names, load
 
+from .. import package_version
 from ..errors import CampaignAborted, UsageError
 from ..names import method_names, state_constraint_names
 from ..records import EPISODE_OK
@@ -117,13 +117,6 @@ def _check_episodes(episodes, scenario):
                          f"{memory / 2**30:.0f} GiB: at most {fit} episodes per method here")
 
 
-def _package_version():
-    try:
-        return importlib.metadata.version("cilqg")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
-
-
 def _resume_hint(scenario_arg, plan, backend, scheduler):
     """The command that resumes this run: its scenario (a file as an absolute path), ``--out``, and
     the flags that chose where it runs (``--jobs``, ``--backend``, ``--scheduler``,
@@ -150,6 +143,9 @@ def _check_out(out, resume):
         if has_store(run_dir):
             raise UsageError(f"--out {str(run_dir)!r} already holds a campaign store; pass --resume to continue it "
                              "or choose another --out")
+        if run_dir.is_dir() and any(run_dir.iterdir()):
+            raise UsageError(f"--out {str(run_dir)!r} holds other files and no campaign store; a new campaign "
+                             "needs a new or empty folder (its store, recordings and reports go there)")
         return run_dir
     run_dir = check_path_text("--out", out)
     store = store_path(run_dir)
@@ -226,7 +222,7 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
 
 def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None, out=None, resume=False, log=None,
                  backend="loky", scheduler=None, progress=True, on_episode=None, argv=None, on_workers_lost=None,
-                 announce=None, estimator=None, pilot=None):
+                 announce=None, estimator=None, pilot=None, meta=None):
     """Run (or resume) a campaign and return the ``--json`` dict (statistics from the store).
 
     ``methods``: list or comma-separated string (default all, or the stored ones on resume);
@@ -246,6 +242,8 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
     stderr and the same exception is re-raised; a crashed worker or a Dask cluster left without
     workers raises `CampaignAborted`.  A method whose every episode failed has ``verdict`` None
     and says why in ``no_verdict``; every method has ``first_error`` (None without failures).
+    ``meta``: the caller's entries of the run's metadata, written with the run's own before the first
+    episode (the until-settled test's state, so that a resume interrupted in its first batch knows it).
     """
     t0 = time.perf_counter()
     plan = _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend, scheduler, on_workers_lost,
@@ -261,7 +259,7 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
         store = Store(plan["run_dir"]) if plan["stored"] is not None else create_store(plan["run_dir"])
         try:
             result = _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, announce, on_episode,
-                              sys.argv if argv is None else argv, t0)
+                              sys.argv if argv is None else argv, t0, meta)
         finally:
             store.close()
     finally:
@@ -270,15 +268,18 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
     return result
 
 
-def _write_meta(store, plan, scenario, argv, workers, backend):
+def _write_meta(store, plan, scenario, argv, workers, backend, extra=None):
     """The run's parameters; ``workers``: how many worker processes run at once (the solve times depend
-    on it: workers that share cores slow each other's solves), stored for the run and for each resume."""
+    on it: workers that share cores slow each other's solves), stored for the run and for each resume;
+    ``extra``: the caller's entries (`run_campaign`'s ``meta``)."""
+    if extra:
+        store.write_run(dict(extra))
     stored = plan["stored"]
     now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     if stored is None:
         store.write_run({
             "scenario_name": scenario.name, "scenario_text": scenario.text, "scenario_sha256": plan["sha"],
-            "scenario_source": scenario.source, "seed": plan["seed"], "package_version": _package_version(),
+            "scenario_source": scenario.source, "seed": plan["seed"], "package_version": package_version(),
             "methods": plan["methods"], "episodes": plan["episodes"], "p": scenario.p, "horizon": scenario.horizon,
             "dt": scenario.dt, "state_names": state_constraint_names(scenario), "created": now,
             "machine": {"platform": platform.platform(), "python": platform.python_version(),
@@ -290,7 +291,7 @@ def _write_meta(store, plan, scenario, argv, workers, backend):
     # the run keeps the recording policy it began with; a resume with another `--log` says so in its own entry
     store.write_run({"methods": methods, "episodes": max(int(stored.get("episodes") or 0), plan["episodes"]),
                      "resumes": list(stored.get("resumes") or []) + [{"time": now, "argv": list(argv),
-                                                                      "package_version": _package_version(),
+                                                                      "package_version": package_version(),
                                                                       "log_policy": plan["policy"].spec,
                                                                       "workers": workers, "backend": backend}]})
 
@@ -320,12 +321,13 @@ def _stream(tasks, in_process, backend, dask, jobs, plan, say):
     return iter_loky(tasks, jobs)
 
 
-def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, announce, on_episode, argv, t0):
+def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, announce, on_episode, argv, t0,
+             extra_meta=None):
     scenario, methods, episodes, jobs, seed, policy, run_dir, pending = (
         plan[k] for k in ("scenario", "methods", "episodes", "jobs", "seed", "policy", "run_dir", "pending"))
     in_process = backend == "loky" and jobs == 1
     workers = dask.workers if dask is not None else jobs
-    _write_meta(store, plan, scenario, argv, workers, backend)
+    _write_meta(store, plan, scenario, argv, workers, backend, extra_meta)
     aims = plan["aims"]
     if aims:
         save_aims(run_dir, aims)
@@ -390,6 +392,7 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
                f"{store.path}; resume with: {_resume_hint(scenario_arg, plan, backend, scheduler)}")
         if interrupted is not None:
             print(msg, file=sys.stderr)
+            interrupted.resume_hint_printed = True  # a caller that runs campaigns in turn need not repeat it
             raise interrupted
         raise CampaignAborted(msg) from crashed
     elapsed = time.perf_counter() - t0

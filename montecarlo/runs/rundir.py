@@ -43,8 +43,10 @@ def default_run_dir(scenario_name, root="logs"):
 
 
 def check_path_text(flag, path):
-    """``path`` as an absolute `Path`; a NUL character in it is a `UsageError` naming ``flag``."""
+    """``path`` as an absolute `Path`; an empty path or a NUL character in it is a `UsageError` naming ``flag``."""
     text = os.fspath(path)
+    if not text:
+        raise UsageError(f"{flag}: an empty path (name the run directory)")
     if "\0" in text:
         raise UsageError(f"{flag} {text!r}: a path cannot contain a NUL character")
     return Path(os.path.abspath(text))

@@ -29,10 +29,10 @@ from ..errors import UsageError
 from ..names import state_constraint_names
 from ..results.sequential import (DEFAULT_ALPHA, STATE_KEY, TEST, UNTIL_SETTLED, min_trials_to_hold, prefix_summary,
                                   prior, sequential_summary, threshold)
-from ..results.store import Store
+from ..results.store import Store, has_store
 from .campaign import _check_episodes, _check_int, _plan, _resume_hint, run_campaign
 
-__all__ = ["run_until_settled", "DEFAULT_MAX_EPISODES", "DEFAULT_BATCH", "KEY"]
+__all__ = ["run_until_settled", "stops_when_settled", "DEFAULT_MAX_EPISODES", "DEFAULT_BATCH", "KEY"]
 
 DEFAULT_MAX_EPISODES = 20000
 DEFAULT_BATCH = 200
@@ -130,7 +130,7 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
                     last = run_campaign(scenario_arg, group, target, jobs, plan["seed"], run_dir, resume=is_resume,
                                         log=log, backend=backend, scheduler=scheduler,
                                         on_workers_lost=on_workers_lost, progress=progress,
-                                        announce=announce if n_run == 0 else False, argv=argv)
+                                        announce=announce if n_run == 0 else False, argv=argv, meta={KEY: state})
                     n_run += last["episodes_run"]
                     is_resume = True
                 with Store(run_dir) as st:
@@ -139,11 +139,22 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
                         if progress:
                             print(_progress_line(target, m, s, state["threshold"]), file=sys.stderr)
                     st.write_run({KEY: state})
-    except KeyboardInterrupt:
-        print(f"sequential campaign interrupted; continue with: {_resume_hint(scenario_arg, plan, backend, scheduler)} --until-settled",
-              file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        if not getattr(exc, "resume_hint_printed", False):  # interrupted between two batches
+            print(f"sequential campaign interrupted; resume with: {_resume_hint(scenario_arg, plan, backend, scheduler)}",
+                  file=sys.stderr)
+            exc.resume_hint_printed = True
         raise
     return _result(run_dir, scenario, names, state, methods, plan, last, n_run, time.perf_counter() - t0, backend)
+
+
+def stops_when_settled(out):
+    """True if the run directory ``out`` holds a store whose run stops when its verdict is settled
+    (its test's state, stored before its first episode): its ``--resume`` continues that test."""
+    if out is None or not has_store(out):
+        return False
+    with Store(out, readonly=True) as st:
+        return isinstance(st.run_meta().get(KEY), dict)
 
 
 def _stored_prefix(run_dir, methods, n):

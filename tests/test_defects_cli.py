@@ -1,0 +1,224 @@
+"""Defects a new user met in the command line's output: JSON that no reader accepts, files that are not
+stores, an until-settled run resumed as a fixed-n one, interrupts without a word, pictures named
+anything, a user's scenario passing for a built-in, and refinements skipped in silence."""
+import json
+import math
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from cilqg.oracle import GAP_FLOOR, OracleResult
+from montecarlo import cli
+from montecarlo.cli import validate as cli_validate
+from montecarlo.cli.jsonout import json_text, strict
+from montecarlo.results.store import Store
+from montecarlo.runs import sequential
+from montecarlo.runs.campaign import run_campaign
+from montecarlo.runs.sequential import run_until_settled, stops_when_settled
+from scenarios.loader import BUILTIN_DIR
+
+TWO_STATIC = (BUILTIN_DIR / "two-static.toml").read_text()
+
+
+def run_cli(argv, capsys):
+    """``(exit status, stdout, stderr lines)`` of ``cilqg argv``."""
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, [line for line in err.splitlines() if line.strip()]
+
+
+def no_obstacles(tmp_path):
+    """two-static without its obstacles: no state chance constraint at all."""
+    head, tail = TWO_STATIC.split("[[obstacles]]", 1)
+    path = tmp_path / "empty-road.toml"
+    path.write_text(head + tail[tail.index("[episode]"):])
+    return path
+
+
+def strict_loads(text):
+    """``json.loads`` that refuses ``Infinity`` and ``NaN``, as every other JSON reader does."""
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+    return json.loads(text, parse_constant=refuse)
+
+
+# ----------------------------------------------------------------------------- strict JSON
+def test_json_text_writes_non_finite_numbers_as_null():
+    value = {"a": -math.inf, "b": [np.float64("nan"), np.int64(3), (1.5, np.inf)], "c": np.array([1.0, np.nan])}
+    assert strict_loads(json_text(value)) == {"a": None, "b": [None, 3, [1.5, None]], "c": [1.0, None]}
+    assert strict({"k": 2.0}) == {"k": 2.0}
+
+
+def test_plan_json_of_a_scenario_without_obstacles_is_json(tmp_path, capsys):
+    path = no_obstacles(tmp_path)
+    rc, out, lines = run_cli(["plan", path, "--json"], capsys)
+    assert rc == 0 and lines == []
+    doc = strict_loads(out)  # before: "chance_margin": -Infinity
+    assert doc["chance_margin"] is None and doc["control_margin"] < 0
+    rc, out, _ = run_cli(["plan", path], capsys)
+    assert rc == 0 and "chance_margin  -  " in out and "no state chance constraint" in out and "inf" not in out
+
+
+# ----------------------------------------------------------------------------- files that are not stores
+@pytest.mark.parametrize("contents", [b"hello\n", b""], ids=["not-sqlite", "empty"])
+def test_a_file_that_is_not_a_store_is_one_line_and_stays_untouched(contents, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    store = run / "campaign.sqlite"
+    store.write_bytes(contents)
+    for argv in (["compare", run], ["validate", "two-static", "--resume", "--out", run, "--jobs", "1"],
+                 ["report", run]):
+        rc, out, lines = run_cli(argv, capsys)  # before: a traceback of sqlite3, exit 1 (compare, resume)
+        assert rc == 2 and len(lines) == 1, (argv, lines)
+        assert "is not a" in lines[0] and "campaign store" in lines[0] and str(store) in lines[0], lines[0]
+    assert store.read_bytes() == contents
+    assert sorted(p.name for p in run.iterdir()) == ["campaign.sqlite"]
+
+
+def test_compare_and_replay_name_a_file_that_is_not_a_run(tmp_path, capsys):
+    path = tmp_path / "scenario.toml"
+    path.write_text(TWO_STATIC)
+    for argv in (["compare", path], ["replay", path, "--print"]):
+        rc, _, lines = run_cli(argv, capsys)
+        assert rc == 2 and len(lines) == 1 and "a file, not a run directory or a campaign store" in lines[0], lines
+
+
+def test_replay_takes_the_store_file_of_a_run(small_scenario, tmp_path, capsys):
+    out = tmp_path / "run"
+    run_campaign(small_scenario, "cilqr", 2, 1, 0, out, log="all", progress=False)
+    rc_dir, by_dir, _ = run_cli(["replay", out, "--print"], capsys)
+    rc_file, by_file, lines = run_cli(["replay", out / "campaign.sqlite", "--print"], capsys)
+    assert rc_dir == rc_file == 0 and lines == [] and by_file == by_dir and ".rrd" in by_file
+
+
+# ----------------------------------------------------------------------------- scenarios and run folders
+def test_check_refuses_a_zero_measurement_floor(tmp_path, capsys):
+    path = tmp_path / "exact.toml"  # at a standstill R = floor I: zero makes the innovation covariance singular
+    path.write_text(TWO_STATIC.replace("measurement_floor = 1e-6", "measurement_floor = 0.0", 1))
+    assert "measurement_floor = 0.0" in path.read_text()
+    rc, _, lines = run_cli(["check", path], capsys)
+    assert rc == 2 and len(lines) == 1 and "noise.measurement_floor" in lines[0] and "(0, " in lines[0], lines
+
+
+def test_a_new_campaign_refuses_a_folder_holding_other_files(tmp_path, capsys):
+    folder = tmp_path / "logs"
+    (folder / "an-earlier-run").mkdir(parents=True)
+    rc, _, lines = run_cli(["validate", "two-static", "--episodes", "1", "--jobs", "1", "--out", folder], capsys)
+    assert rc == 2 and len(lines) == 1 and "holds other files and no campaign store" in lines[0], lines
+    assert [p.name for p in folder.iterdir()] == ["an-earlier-run"]
+
+
+# ----------------------------------------------------------------------------- until settled, interrupted
+def _interrupting(after):
+    """`run_campaign` that raises Ctrl-C after ``after`` committed episodes of its first call."""
+    calls = []
+
+    def run(*args, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            def stop(method, index, n_done):
+                if n_done >= after:
+                    raise KeyboardInterrupt
+            kw["on_episode"] = stop
+        return run_campaign(*args, **kw)
+    return run
+
+
+@pytest.mark.slow
+def test_a_resume_continues_the_until_settled_test_interrupted_in_its_first_batch(
+        small_scenario, tmp_path, capsys, monkeypatch):
+    whole = run_until_settled(small_scenario, "cilqr", max_episodes=12, batch=4, jobs=1, seed=2,
+                              out=tmp_path / "whole", progress=False)
+    out = tmp_path / "cut"
+    monkeypatch.setattr(sequential, "run_campaign", _interrupting(2))
+    with pytest.raises(KeyboardInterrupt):
+        run_until_settled(small_scenario, "cilqr", max_episodes=12, batch=4, jobs=1, seed=2, out=out, progress=False)
+    hints = [line for line in capsys.readouterr().err.splitlines() if "resume with" in line]
+    assert len(hints) == 1, hints  # before: two, the first of which resumed a fixed-n campaign
+    assert stops_when_settled(out)  # the test's state is stored before its first episode
+    monkeypatch.undo()
+    rc, stdout, _ = run_cli(["validate", small_scenario, "--resume", "--out", out, "--jobs", "1", "--json"], capsys)
+    assert rc == 0
+    resumed = json.loads(stdout)["methods"]["cilqr"]
+    for key in ("verdict", "episodes", "stopping"):
+        assert resumed[key] == whole["methods"]["cilqr"][key], key
+    assert resumed["stopping"]["rule"] == sequential.UNTIL_SETTLED
+    rc, _, lines = run_cli(["validate", small_scenario, "--resume", "--out", out, "--episodes", "30"], capsys)
+    assert rc == 2 and "--episodes: the run in" in lines[0] and "stops when its verdict is settled" in lines[0]
+
+
+def test_an_interrupt_before_the_campaign_says_so(monkeypatch, capsys):
+    def interrupted(hint):
+        def campaign(*a, **k):
+            exc = KeyboardInterrupt()
+            if hint:
+                exc.resume_hint_printed = True
+            raise exc
+        return campaign
+    for hint, expected in ((False, ["cilqg: interrupted"]), (True, [])):
+        monkeypatch.setattr(cli_validate, "_campaign", lambda args, h=hint: interrupted(h))
+        rc, _, lines = run_cli(["validate", "two-static", "--episodes", "1"], capsys)
+        assert (rc, lines) == (130, expected)
+
+
+LOAD_AND_INTERRUPT = """
+import builtins, os, signal
+real = builtins.__import__
+def importing(name, *args, **kw):
+    if name == "cilqg.interrupts":  # the first import after the command line's handler is set
+        os.kill(os.getpid(), signal.SIGINT)
+    return real(name, *args, **kw)
+builtins.__import__ = importing
+import montecarlo.cli
+print("loaded")
+"""
+
+
+def test_ctrl_c_while_the_command_line_loads_is_one_line():
+    proc = subprocess.run([sys.executable, "-c", LOAD_AND_INTERRUPT], capture_output=True, text=True, timeout=120)
+    assert (proc.returncode, proc.stdout, proc.stderr.strip()) == (130, "", "cilqg: interrupted")
+
+
+def test_the_version(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out.startswith("cilqg ")
+
+
+# ----------------------------------------------------------------------------- bench, plan, optimality
+def test_bench_names_a_users_scenario_by_its_file(tmp_path, capsys):
+    path = tmp_path / "my-two-static.toml"  # another layout under the built-in's name
+    path.write_text(TWO_STATIC.replace("[[25.0, 3.3], [31.0, 3.3]", "[[26.0, 3.3], [31.0, 3.3]", 1))
+    assert path.read_text() != TWO_STATIC
+    rc, out, _ = run_cli(["bench", "--runs", "1", "--methods", "cilqg", "--scenarios", f"{path},two-static"], capsys)
+    assert rc == 0
+    mine, builtin = [line for line in out.splitlines() if line.split()[1:2] == ["cilqg"]]
+    assert mine.startswith(str(path)) and not mine.rstrip().endswith("ms")  # no paper figure beside it
+    assert builtin.startswith("two-static ") and builtin.rstrip().endswith("ms")
+    assert "1 cold solve each" in out
+
+
+def test_a_refinement_that_cannot_be_made_says_why(capsys):
+    rc, out, _ = run_cli(["plan", "dynamic", "--method", "gbsp", "--refine"], capsys)
+    assert rc == 0 and "not refined (--refine): gbsp's constraints are soft penalties" in out
+    rc, out, _ = run_cli(["plan", "dynamic", "--method", "gbsp", "--refine", "--json"], capsys)
+    assert json.loads(out)["not_refined"] == "gbsp's constraints are soft penalties"
+    rc, out, _ = run_cli(["plan", "dynamic", "--method", "gbsp"], capsys)
+    assert rc == 0 and "not refined" not in out
+
+
+def test_the_oracle_gives_no_relative_gap_to_a_cost_near_zero():
+    def result(cost, start, changed=0):
+        return OracleResult(method="cilqg", cost=cost, ipopt_cost=cost, start_cost=start, max_constraint=-1.0,
+                            start_max_constraint=-1.0, status="Solve_Succeeded", success=True, iterations=1,
+                            solves=1, features_changed=changed, defect=0.0, states=None, controls=None, cov=None,
+                            seconds=0.0)
+    assert result(2.0, 2.5).gap == pytest.approx(0.25)
+    assert math.isnan(result(GAP_FLOOR / 10, 1e-4).gap)  # before: a gap of +1.2e16 %
+    assert result(2.0, 2.5).settled and not result(2.0, 2.5, changed=4).settled
