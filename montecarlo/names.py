@@ -1,4 +1,5 @@
-"""The names a run is keyed by: the planning methods (checked once, here) and the constraints.
+"""The names a run is keyed by: the planning methods (checked once, here), the scenarios a flag lists and
+the constraints.
 
 Constraint names come from the planner (`cilqg.problem.state_constraint_names`, whose order is the
 order of every margins array: static obstacles, moving obstacles, then the speed bound, and
@@ -6,10 +7,11 @@ order of every margins array: static obstacles, moving obstacles, then the speed
 """
 from cilqg.problem import CONTROL_CONSTRAINT_NAMES, METHODS
 from cilqg.problem import state_constraint_names as _planner_names
+from scenarios.loader import ScenarioError, load
 
 from .errors import UsageError
 
-__all__ = ["comma_names", "method_names", "state_constraint_names", "CONTROL_CONSTRAINT_NAMES"]
+__all__ = ["comma_names", "load_scenarios", "method_names", "state_constraint_names", "CONTROL_CONSTRAINT_NAMES"]
 
 
 def comma_names(text, flag, what):
@@ -22,6 +24,20 @@ def comma_names(text, flag, what):
     if not all(names):
         raise UsageError(f"{flag}: an empty {what} name in {text if isinstance(text, str) else ','.join(raw)!r}")
     return list(dict.fromkeys(names))
+
+
+def load_scenarios(names, flag):
+    """The scenarios of ``names`` (built-in names or file paths, `scenarios.loader.load`); an unknown name
+    is a `UsageError` naming ``flag`` (a malformed file keeps its own message, naming its field)."""
+    out = []
+    for name in names:
+        try:
+            out.append(load(name))
+        except ScenarioError as err:
+            if err.field != "scenario":
+                raise
+            raise UsageError(f"{flag}: {err.message}") from None
+    return out
 
 
 def method_names(text, flag="--methods", allow_many=True):

@@ -181,7 +181,7 @@ def loads(text, source="<string>"):
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError("toml", _toml_message(exc), source) from None
+        raise ScenarioError("toml", _toml_message(exc, text), source) from None
     try:
         return _build(Table(data, ""), text, source)
     except ScenarioError as exc:
@@ -189,13 +189,18 @@ def loads(text, source="<string>"):
         raise exc from None
 
 
-def _toml_message(exc):
-    """``line L, column C: <tomllib's message>`` (tomllib ends its messages with the position)."""
+def _toml_message(exc, text):
+    """``line L, column C: <tomllib's message>`` (tomllib ends its messages with the position), with the
+    key of that line where tomllib does not name it (a key given twice: "Cannot overwrite a value")."""
     msg = str(exc)
     m = re.search(r"\(at line (\d+), column (\d+)\)\s*$", msg)
-    if m:
-        return f"line {m.group(1)}, column {m.group(2)}: {msg[:m.start()].strip()}"
-    return msg
+    if not m:
+        return msg
+    line, what = int(m.group(1)), msg[:m.start()].strip()
+    lines = text.splitlines()
+    if what.startswith("Cannot overwrite") and 0 < line <= len(lines) and "=" in lines[line - 1]:
+        what += f" ({lines[line - 1].split('=', 1)[0].strip()!r} is given twice)"
+    return f"line {line}, column {m.group(2)}: {what}"
 
 
 # ---------------------------------------------------------------------------- the scenario

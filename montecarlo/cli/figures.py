@@ -23,7 +23,8 @@ def _scenario_names(text):
     names = comma_names(text, "--scenarios", "scenario")
     for name in names:
         if name not in known:
-            raise UsageError(f"unknown scenario {name!r} (choose from {', '.join(known)})")
+            raise UsageError(f"--scenarios: unknown scenario {name!r} (the figures are the built-ins': "
+                             f"choose from {', '.join(known)})")
     return names
 
 

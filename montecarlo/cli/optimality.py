@@ -2,10 +2,10 @@
 import numpy as np
 
 from cilqg.oracle import GAP_FLOOR, INSTALL_HINT, available
-from scenarios.loader import builtin_names, load
+from scenarios.loader import builtin_names
 
 from ..errors import UsageError
-from ..names import method_names
+from ..names import load_scenarios, method_names
 from .planning import REFINE_HELP
 from ..reporting.optimality import HOLDS_TOL, optimality
 from .jsonout import json_text
@@ -23,7 +23,7 @@ def add_optimality_arguments(p):
 
 def run_optimality(args):
     methods = method_names(args.methods)
-    scenarios = [load(n) for n in (args.scenarios or builtin_names())]
+    scenarios = load_scenarios(args.scenarios or builtin_names(), "scenario")
     if args.refine:
         scenarios = [sc.refined() for sc in scenarios]
     if not available():

@@ -5,7 +5,7 @@ from cilqg.problem import METHODS
 from scenarios.loader import builtin_names, load
 
 from ..errors import UsageError
-from ..names import comma_names, method_names
+from ..names import comma_names, load_scenarios, method_names
 from .planning import REFINE_HELP
 from ..reporting.paper import PAPER_TABLE_I
 from ..reporting.timing import bench, profile, replans
@@ -39,7 +39,7 @@ def run_bench(args):
         raise UsageError(f"--replans must be >= 1 (got {args.replans})")
     methods = method_names(args.methods) if args.methods else ["cilqg"] if args.replans else list(METHODS)
     names = builtin_names() if args.scenarios is None else comma_names(args.scenarios, "--scenarios", "scenario")
-    scenarios = [load(n) for n in names]
+    scenarios = load_scenarios(names, "--scenarios")
     if args.refine:
         scenarios = [sc.refined() for sc in scenarios]
     compile_s = warm_up(scenarios[0].problem(), "cilqg")
