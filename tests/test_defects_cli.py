@@ -222,3 +222,13 @@ def test_the_oracle_gives_no_relative_gap_to_a_cost_near_zero():
     assert result(2.0, 2.5).gap == pytest.approx(0.25)
     assert math.isnan(result(GAP_FLOOR / 10, 1e-4).gap)  # before: a gap of +1.2e16 %
     assert result(2.0, 2.5).settled and not result(2.0, 2.5, changed=4).settled
+
+
+def test_a_finished_campaign_leaves_its_store_alone_in_its_folder(small_scenario, tmp_path, capsys):
+    out = tmp_path / "run"
+    for extra in ([], ["--resume", "--episodes", "2"]):
+        rc, _, _ = run_cli(["validate", small_scenario, "--methods", "cilqr", "--episodes", "1", "--jobs", "1",
+                            "--out", out, *extra], capsys)
+        assert rc == 0
+        # before: campaign.sqlite-wal and -shm too, left by the read-only look at the failures
+        assert sorted(p.name for p in out.iterdir()) == ["campaign.sqlite"]

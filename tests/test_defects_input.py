@@ -233,6 +233,7 @@ BAD_FLAGS = [
     ("record-no-method", ["record", "two-static", "--episode", "0", "--seed", "0"], "required: --method"),
     ("record-method-unknown", RECORD + ["--method", "nope"], "--method: unknown method 'nope'"),
     ("record-episode-negative", RECORD + ["--episode", "-1"], "--episode"),
+    ("record-episode-huge", RECORD + ["--episode", "99999999999999999999999"], "--episode must be in [0, 2,000,000)"),
     ("record-episode-abc", RECORD + ["--episode", "abc"], "argument --episode"),
     ("record-seed-negative", RECORD + ["--seed", "-1"], "--seed"),
     ("record-out-under-a-file", RECORD + ["--out", "FILE/rec"], "--out"),

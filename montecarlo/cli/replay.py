@@ -10,7 +10,8 @@ from ..names import method_names
 from ..recording.catalog import recorded_episodes, rerecord
 from ..recording.viewer import ScreenshotUnavailable, open_viewer, screenshot
 from ..results.store import has_store
-from ..runs.importance import read_proposal
+from ..runs.campaign import MAX_EPISODES
+from ..runs.importance import PILOT_FIRST_INDEX, read_proposal
 from ..runs.rare import weighted_streams
 from ..warmup import warm_up
 
@@ -29,8 +30,10 @@ def add_record_arguments(p):
 
 def run_record(args):
     (method,) = method_names(args.method, flag="--method", allow_many=False)
-    if args.episode < 0:
-        raise UsageError(f"--episode must be >= 0 (got {args.episode})")
+    if not 0 <= args.episode < PILOT_FIRST_INDEX + MAX_EPISODES:
+        raise UsageError(f"--episode must be in [0, {PILOT_FIRST_INDEX + MAX_EPISODES:,}) (a campaign's episodes are "
+                         f"below {MAX_EPISODES:,}, an --estimator is pilot's from {PILOT_FIRST_INDEX:,}), "
+                         f"got {args.episode}")
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0 (got {args.seed})")
     sc = load(args.scenario)
