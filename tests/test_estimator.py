@@ -10,6 +10,8 @@ import pytest
 from montecarlo import cli
 from montecarlo.loop.episode import run_episode
 from montecarlo.recording.catalog import recorded_episodes
+from montecarlo.reporting.data import stored_scenario
+from montecarlo.results.compare import compare_runs
 from montecarlo.runs import importance
 from montecarlo.runs.campaign import run_campaign
 from montecarlo.results.store import Store
@@ -256,3 +258,20 @@ def test_record_with_a_bad_proposal_is_one_line_and_exit_2(gap_file, tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and needle in err[0] and "--proposal" in err[0], err
     assert not (tmp_path / "rec").exists()
+
+
+@pytest.mark.slow
+def test_compare_shows_the_weighted_figures_and_the_verdict_validate_gives(weighted, capsys):
+    out, res = weighted
+    s = res["methods"]["cilqg"]
+    vd = s["verdict_detail"]
+    (row,) = compare_runs([out], stored_scenario)
+    assert (row["estimator"], row["interval"]) == ("is", "asymptotic")
+    assert [row[k] for k in ("worst", "worst_rate", "worst_lower", "worst_upper")] == \
+        [vd[k] for k in ("worst", "worst_rate", "worst_lower", "worst_upper")]
+    assert row["episode_violation"] == s["episode_violation"]["rate"]
+    assert row["verdict"] is None and row["no_verdict"] == s["no_verdict"]
+    assert cli.main(["compare", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert f"| no verdict: {s['no_verdict']} |" in table and " (weighted) |" in table
+    assert "importance-sampled run (`--estimator is`)" in table

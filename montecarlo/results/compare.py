@@ -1,9 +1,14 @@
 """Methods side by side, from one or more run directories: the numbers a sign-off compares.
 
-Per (scenario, method) row, from the store alone (the scenario is rebuilt from its stored text):
+Per (scenario, method) row, from the store alone (the scenario is rebuilt from its stored text), in
+the summary ``cilqg validate`` prints (`weighted.run_summary`):
 
 * the verdict's worst pair, its family-wise one-sided bounds ``[L, U]`` (`stats.verdict`), the
-  verdict and the pairs left out for too few trials;
+  verdict (None, and ``no_verdict`` says why, when there is none) and the pairs left out for too few
+  trials; ``estimator`` (``crude`` or ``is``) and ``interval`` (their kind, ``exact`` or
+  ``asymptotic``): an importance-sampled run's rates, intervals and verdict are the weighted ones
+  (`montecarlo.results.weighted`), its replan shares, passage, times and costs those of the episodes
+  as drawn;
 * the episode-violation rate, the shares of infeasible (unrecovered) and of recovered replans
   (`stats.replan_mix`, notes N30), and in the JSON (``blocked_replans``) the share of replans whose
   plan did not get past an obstacle;
@@ -25,8 +30,9 @@ import numpy as np
 
 from scenarios.scenario import Scenario
 
-from .stats import arrays_summary
+from .stats import progress_summary
 from .store import Store, worker_counts, worker_text
+from .weighted import run_summary
 
 __all__ = ["compare_runs", "final_arclength", "passed_obstacles", "closed_loop_cost", "format_comparison"]
 
@@ -91,7 +97,7 @@ def _unmet_share(by):
 
 def _row(store, method, scenario, meta):
     a = store.arrays(method)
-    s = arrays_summary(a, p=scenario.p, state_names=meta.get("state_names"), scenario=scenario)
+    s = run_summary(store, method, meta, scenario)
     ok = a["episodes_ok"]
     states, valid = a["true_state"][ok], a["valid"][ok]
     vd = s["verdict_detail"]
@@ -105,15 +111,17 @@ def _row(store, method, scenario, meta):
     return {
         "scenario": scenario.name, "method": method, "episodes": s["episodes"],
         "worst": vd["worst"], "worst_rate": vd["worst_rate"], "worst_lower": vd["worst_lower"],
-        "worst_upper": vd["worst_upper"], "verdict": s["verdict"], "undersampled": vd["undersampled"],
-        "pairs": vd["pairs"], "episode_violation": s["episode_violation"]["rate"],
+        "worst_upper": vd["worst_upper"], "verdict": s["verdict"], "no_verdict": s.get("no_verdict"),
+        "undersampled": vd.get("undersampled"), "pairs": vd["pairs"], "estimator": s["estimator"]["name"],
+        "interval": vd.get("interval") or s["rate_intervals"]["episode_violation"]["kind"],
+        "episode_violation": s["episode_violation"]["rate"],
         "infeasible_replans": (s.get("replans") or {}).get("infeasible"),
         "recovered_replans": (s.get("replans") or {}).get("recovered"),
         "max_iterations_replans": (s.get("replans") or {}).get("max_iterations"),
         "blocked_replans": s.get("replans_blocked"),
         "unmet_violation_share": _unmet_share(s.get("violations_by_replan")),
         "passed": None if passed is None else float(passed.mean()),
-        "reached_stop": s["progress"]["reached_stop"],
+        "reached_stop": progress_summary(ok, a["valid"], scenario.episode_steps, scenario.dt)["reached_stop"],
         "time_to_stop_median_s": float(np.median(t_stop)) if len(t_stop) else None,
         "progress_speed_mean": float(np.mean(speed)) if len(speed) else None,
         "tracking_cost_mean": float(cost.mean()) if len(cost) else None,
@@ -139,8 +147,16 @@ def _pct(x, digits=2):
     return "-" if x is None else f"{100 * x:.{digits}f} %"
 
 
+def _verdict(r):
+    """The verdict cell: the verdict with the pairs left out for too few trials, or why there is none."""
+    left = "" if r["undersampled"] is None else f" ({r['undersampled']} of {r['pairs']})"
+    if r["verdict"] is None:
+        return "no verdict" + (f": {r['no_verdict']}" if r["no_verdict"] else left)
+    return r["verdict"] + left
+
+
 def format_comparison(rows):
-    """A Markdown table of `compare_runs` rows."""
+    """A Markdown table of `compare_runs` rows, and under it which rows are importance-sampled."""
     head = ("| scenario | method | episodes | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
             "| episode violation | infeasible / recovered / max-iter replans | violations after those unmet "
             "| passed obstacles "
@@ -150,14 +166,19 @@ def format_comparison(rows):
         worst = "-" if r["worst"] is None else f"k={r['worst'][0]} {r['worst'][1]}"
         band = "-" if r["worst_rate"] is None else (f"{_pct(r['worst_rate'])} [{_pct(r['worst_lower'])}, "
                                                      f"{_pct(r['worst_upper'])}]")
+        band += " (weighted)" if r["estimator"] == "is" else ""
         t = r["time_to_stop_median_s"]
         lines.append(" | ".join([
             f"| {r['scenario']}", r["method"], str(r["episodes"]), worst, band,
-            f"{r['verdict'] or 'no verdict'} ({r['undersampled']} of {r['pairs']})", _pct(r["episode_violation"], 1),
+            _verdict(r), _pct(r["episode_violation"], 1),
             f"{_pct(r['infeasible_replans'], 1)} / {_pct(r['recovered_replans'], 1)} / "
             f"{_pct(r['max_iterations_replans'], 1)}", _pct(r["unmet_violation_share"], 1),
             _pct(r["passed"], 1), "-" if t is None else ("> limit" if not np.isfinite(t) else f"{t:.1f} s"),
             "-" if r["progress_speed_mean"] is None else f"{r['progress_speed_mean']:.2f} m/s",
             "-" if r["tracking_cost_mean"] is None else f"{r['tracking_cost_mean']:.1f}",
             f"{r['solve_ms_mean']:.2f} / {r['solve_ms_p95']:.2f} ({worker_text(r['workers'])}) |"]))
+    if any(r["estimator"] == "is" for r in rows):
+        lines += ["", "(weighted): an importance-sampled run (`--estimator is`): its rates, intervals and verdict are "
+                      "weighted, the intervals asymptotic (CLT); its replan shares, passage, times and costs are those "
+                      "of the episodes as drawn."]
     return "\n".join(lines)

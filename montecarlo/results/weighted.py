@@ -27,9 +27,9 @@ worst_pair, any, proposal}`` (the full `is_estimate` dicts of the worst pair and
 import numpy as np
 
 from .rare import INSUFFICIENT, MAX_RELATIVE_SE, MIN_FAILURE_ESS, is_estimate
-from .stats import SUMMARIZE_KEYS, rate_intervals, sidak, summarize
+from .stats import SUMMARIZE_KEYS, method_summary, rate_intervals, sidak, summarize
 
-__all__ = ["weighted_summary", "is_weighted", "method_weighted_summary", "ASYMPTOTIC"]
+__all__ = ["weighted_summary", "is_weighted", "method_weighted_summary", "run_summary", "ASYMPTOTIC"]
 
 ASYMPTOTIC = "asymptotic"
 
@@ -67,6 +67,15 @@ def method_weighted_summary(store, method, meta, p=None, state_names=None, confi
     return weighted_summary(store.arrays(method), store.weights(method), float(meta["p"] if p is None else p),
                             meta["state_names"] if state_names is None else state_names,
                             meta["estimator"]["proposals"][method], confidence)
+
+
+def run_summary(store, method, meta, scenario):
+    """The summary of ``method`` in a run's ``store`` that ``cilqg validate`` prints (and ``cilqg
+    compare`` shows): `method_weighted_summary` for an importance-sampled run, else the crude
+    `method_summary` with the ``scenario``'s progress (``meta``: the run's metadata)."""
+    if is_weighted(meta):
+        return method_weighted_summary(store, method, meta, p=scenario.p)
+    return method_summary(store, method, p=scenario.p, state_names=meta["state_names"], scenario=scenario)
 
 
 def weighted_summary(arrays, weights, p, state_names, proposal, confidence=0.95):

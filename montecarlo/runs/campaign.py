@@ -62,9 +62,8 @@ from scenarios.loader import builtin_names, load
 from ..errors import CampaignAborted, UsageError
 from ..names import method_names, state_constraint_names
 from ..records import EPISODE_OK
-from ..results.stats import method_summary
 from ..results.store import Store, has_store, store_path
-from ..results.weighted import is_weighted, method_weighted_summary
+from ..results.weighted import is_weighted, run_summary
 from ..warmup import warm_up
 from .backends import (BACKENDS, DaskBackend, batch_size, batches, iter_inprocess, iter_loky, parse_workers_lost,
                        usable_cores)
@@ -296,14 +295,11 @@ def _write_meta(store, plan, scenario, argv, workers, backend):
 
 
 def _method_result(store, method, scenario, meta):
-    """`method_summary` of ``method`` (`method_weighted_summary` for an ``--estimator is`` run) plus
-    ``first_error`` (the error line of its first failed episode, or None); a method without a single
-    measured episode has no verdict (None) and ``no_verdict`` says why."""
+    """`run_summary` of ``method`` (weighted for an ``--estimator is`` run) plus ``first_error`` (the
+    error line of its first failed episode, or None); a method without a single measured episode has
+    no verdict (None) and ``no_verdict`` says why."""
     weighted = is_weighted(meta)
-    if weighted:
-        s = method_weighted_summary(store, method, meta, p=scenario.p)
-    else:
-        s = method_summary(store, method, p=scenario.p, state_names=meta["state_names"], scenario=scenario)
+    s = run_summary(store, method, meta, scenario)
     first = store.failures(method, limit=1)
     s["first_error"] = first[0][2] if first else None
     if s["verdict"] is None and (not weighted or not s["episodes"]):
