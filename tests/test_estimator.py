@@ -275,3 +275,14 @@ def test_compare_shows_the_weighted_figures_and_the_verdict_validate_gives(weigh
     table = capsys.readouterr().out
     assert f"| no verdict: {s['no_verdict']} |" in table and " (weighted) |" in table
     assert "importance-sampled run (`--estimator is`)" in table
+
+
+@pytest.mark.slow
+def test_weighted_report_prints_the_weighted_rate_and_labels_the_raw_count(weighted):
+    out, res = weighted
+    ev = res["methods"]["cilqg"]["episode_violation"]
+    assert cli.main(["report", str(out), "--no-screenshots"]) == 0
+    row = next(ln for ln in (out / "report.md").read_text().splitlines() if ln.startswith("| `cilqg` | 6 | 0 |"))
+    assert (f"| {ev['rate']:.4f} [{ev['lower95']:.4f}, {ev['upper95']:.4f}] (weighted; {ev['violations']} of 6 "
+            "episodes violated) |") in row
+    assert f"{ev['violations']}/6 =" not in row

@@ -222,6 +222,18 @@ def test_is_estimate_rejects_mismatched_input_and_returns_plain_types():
     assert all(type(v) in (float, int, bool, str, list, type(None)) for v in r.values())
 
 
+
+def test_is_interval_of_a_probability_lies_in_zero_one():
+    """A few heavy weights (two failures weighing 3 in ten draws): the CLT interval P_hat +/- z se
+    would reach 1.39 and go below 0; a probability's bounds are clipped to [0, 1], the estimate is not."""
+    f = np.array([3.0, 3.0, 0.1, 0.1] + [0.0] * 6)
+    ind = f > 0
+    log_w = np.log(np.where(ind, f, 1.0))
+    r = is_estimate(ind, log_w)
+    est, se = f.mean(), f.std(ddof=1) / np.sqrt(f.size)
+    assert r["estimate"] == pytest.approx(est) and est + 1.96 * se > 1.0 and est - 1.96 * se < 0.0
+    assert r["interval"] == [0.0, 1.0] and all(type(v) is float for v in r["interval"])
+
 # --- weighted closed-loop episodes on the real simulator (montecarlo.runs.rare) -------------------
 
 from montecarlo.loop import simulator as sim                          # noqa: E402

@@ -25,10 +25,13 @@ def fmt_band(b, nd=2):
     return "—" if b is None else f"[{b[0]:.{nd}f}, {b[1]:.{nd}f}]"
 
 
-def fmt_rate(k, n, rate, lo, hi):
-    """``"k/n = rate [lo, hi]"`` as printed in the verdicts table."""
+def fmt_rate(k, n, rate, lo, hi, weighted=False):
+    """``"k/n = rate [lo, hi]"`` as printed in the verdicts table; ``weighted`` (importance sampling):
+    ``"rate [lo, hi] (weighted; k of n episodes violated)"``, the raw count apart from the weighted rate."""
     if rate is None:
         return "—"
+    if weighted:
+        return f"{rate:.4f} [{lo:.4f}, {hi:.4f}] (weighted; {k} of {n} episodes violated)"
     return f"{k}/{n} = {rate:.4f} [{lo:.4f}, {hi:.4f}]"
 
 

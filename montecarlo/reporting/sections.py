@@ -70,7 +70,8 @@ def section_verdicts(doc, meta, data, scenario, rel):
         worst = "—" if sv["worst_step"] is None else (f"{sv['worst_constraint']} @ k={sv['worst_step']}: "
                                                       f"{fmt_num(sv['max_rate'])}")
         rows.append((f"`{md.name}`", E, s["failed_episodes"],
-                     fmt_rate(ev["violations"], E, ev["rate"], ev["lower95"], ev["upper95"]),
+                     fmt_rate(ev["violations"], E, ev["rate"], ev["lower95"], ev["upper95"],
+                              weighted=(s.get("estimator") or {}).get("name") == "is"),
                      fmt_num(s["time_average_violation"]), worst, fmt_num(sv["max_rate_upper95"]),
                      (f"{fmt_num(vd['worst_upper'])} ({'anytime-valid, Bonferroni' if is_sequential(s) else 'Šidák'} "
                       f"over {vd['pairs']} pairs)" if vd["worst_upper"] is not None else "—"),

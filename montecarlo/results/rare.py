@@ -172,11 +172,14 @@ def is_estimate(indicators, log_w, confidence=0.95, min_failure_ess=MIN_FAILURE_
 
         P_hat = mean(f)                      (unbiased: E_q[f] = P)
         se    = std(f, ddof=1) / sqrt(n)
-        interval = P_hat -/+ z se,  z = Phi^-1((1 + confidence) / 2),  lower clipped at 0
+        interval = P_hat -/+ z se,  z = Phi^-1((1 + confidence) / 2),  clipped to [0, 1]
                                     (kind "asymptotic": the CLT, not an exact bound)
         weight ESS  = (sum w)^2 / sum w^2                 (Kish; Owen ch. 9.3)
         failure ESS = (sum f)^2 / sum f^2                 (the ESS of the weights that count)
         relative se = se / P_hat
+
+    A probability's bounds lie in [0, 1]; the estimate itself is left unclipped (unbiased), and with
+    weights up to ``1 / alpha_0`` a handful of draws can put it above 1.
 
     The plain weight ESS stays near ``n`` for a defensive mixture even when the few failures carry
     wildly unequal weights, so it says little about ``P_hat``.  The interval is accepted
@@ -203,7 +206,7 @@ def is_estimate(indicators, log_w, confidence=0.95, min_failure_ess=MIN_FAILURE_
     fess = _ess(f)
     usable = bool(rel is not None and fess >= min_failure_ess and rel <= max_rel_se)
     return {
-        "estimate": est, "se": se, "interval": [max(est - z * se, 0.0), est + z * se],
+        "estimate": est, "se": se, "interval": np.clip([est - z * se, est + z * se], 0.0, 1.0).tolist(),
         "kind": "asymptotic", "confidence": float(confidence), "n": int(n), "failures": int(ind.sum()),
         "weight_ess": _ess(w), "failure_ess": fess, "relative_se": _num(rel),
         "variance_ratio": _num(est * (1.0 - est) / (n * se * se)) if se > 0 else None,
