@@ -78,3 +78,27 @@ def test_compare_without_a_store_is_one_line_and_exit_2(tmp_path, capsys):
     assert cli.main(["compare", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no campaign store" in err[0]
+
+
+@pytest.mark.slow
+def test_compare_counts_failed_episodes_as_validate_does(scenario_file, tmp_path, monkeypatch, capsys):
+    """Episode 1 raises inside the worker (stored with status error): validate says 3 episodes, 1
+    failed; compare says the same (the table's episodes and failed columns, the JSON's keys)."""
+    from montecarlo.runs import worker
+    real = worker.run_episode
+
+    def run_episode(scenario, method, index, *args, **kw):
+        if index == 1:
+            raise RuntimeError("injected failure")
+        return real(scenario, method, index, *args, **kw)
+
+    monkeypatch.setattr(worker, "run_episode", run_episode)
+    out = tmp_path / "run"
+    s = run_campaign(scenario_file, "cilqr", 3, 1, 0, out, progress=False)["methods"]["cilqr"]
+    assert (s["episodes"], s["failed_episodes"]) == (2, 1)
+    (row,) = compare_runs([out], stored_scenario)
+    assert (row["episodes"], row["failed_episodes"]) == (2, 1)
+    assert cli.main(["compare", str(out)]) == 0
+    head, _, line = capsys.readouterr().out.splitlines()[:3]
+    assert head.startswith("| scenario | method | episodes | failed | worst pair |")
+    assert line.startswith("| two-static | cilqr | 3 | 1 | ")

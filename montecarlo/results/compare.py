@@ -3,6 +3,8 @@
 Per (scenario, method) row, from the store alone (the scenario is rebuilt from its stored text), in
 the summary ``cilqg validate`` prints (`weighted.run_summary`):
 
+* ``episodes`` (measured) and ``failed_episodes`` (recorded with status error, left out of every
+  number), as in ``cilqg validate --json``; the table's ``episodes`` is their sum, as validate's is;
 * the verdict's worst pair, its family-wise one-sided bounds ``[L, U]`` (`stats.verdict`), the
   verdict (None, and ``no_verdict`` says why, when there is none) and the pairs left out for too few
   trials; ``estimator`` (``crude`` or ``is``) and ``interval`` (their kind, ``exact`` or
@@ -110,6 +112,7 @@ def _row(store, method, scenario, meta):
     t_stop = np.where(reached, steps * scenario.dt, np.inf)
     return {
         "scenario": scenario.name, "method": method, "episodes": s["episodes"],
+        "failed_episodes": s["failed_episodes"],
         "worst": vd["worst"], "worst_rate": vd["worst_rate"], "worst_lower": vd["worst_lower"],
         "worst_upper": vd["worst_upper"], "verdict": s["verdict"], "no_verdict": s.get("no_verdict"),
         "undersampled": vd.get("undersampled"), "pairs": vd["pairs"], "estimator": s["estimator"]["name"],
@@ -157,7 +160,7 @@ def _verdict(r):
 
 def format_comparison(rows):
     """A Markdown table of `compare_runs` rows, and under it which rows are importance-sampled."""
-    head = ("| scenario | method | episodes | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
+    head = ("| scenario | method | episodes | failed | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
             "| episode violation | infeasible / recovered / max-iter replans | violations after those unmet "
             "| passed obstacles "
             "| time to stop (median) | progress speed | tracking cost | solve ms mean / p95 (workers at once) |")
@@ -169,7 +172,8 @@ def format_comparison(rows):
         band += " (weighted)" if r["estimator"] == "is" else ""
         t = r["time_to_stop_median_s"]
         lines.append(" | ".join([
-            f"| {r['scenario']}", r["method"], str(r["episodes"]), worst, band,
+            f"| {r['scenario']}", r["method"], str(r["episodes"] + r["failed_episodes"]), str(r["failed_episodes"]),
+            worst, band,
             _verdict(r), _pct(r["episode_violation"], 1),
             f"{_pct(r['infeasible_replans'], 1)} / {_pct(r['recovered_replans'], 1)} / "
             f"{_pct(r['max_iterations_replans'], 1)}", _pct(r["unmet_violation_share"], 1),
