@@ -298,3 +298,24 @@ def test_cli_json_and_table(scenario_file, tmp_path, capsys):
     table = capsys.readouterr().out
     assert rc == 0
     assert "cilqg" in table and "verdict" in table and "NEES" in table and f"run dir: {out}" in table
+
+
+def test_episodes_per_method_say_each_methods_count_when_they_differ(reference, scenario_file, tmp_path, capsys):
+    """A resume adding a method with fewer episodes, then an episode lost (as an interrupted run
+    leaves it): validate's header and the report's first paragraph name each method's count."""
+    run = tmp_path / "run"
+    shutil.copytree(reference[0], run)
+    assert cli.main(["validate", scenario_file, "--resume", "--methods", "cilqr", "--episodes", "2", "--jobs", "1",
+                     "--out", str(run)]) == 0
+    each = f"episodes per method: cilqg {EPISODES}, gbsp {EPISODES}, cilqr 2 stored (at most {EPISODES} requested)"
+    assert f"(each step & constraint violated with probability <= 0.02), {each}, seed 0" in capsys.readouterr().out
+    with Store(run) as st:
+        st.delete_episode("gbsp", 3)
+    assert cli.main(["report", str(run), "--no-screenshots"]) == 0
+    capsys.readouterr()
+    text = (run / "report.md").read_text()
+    assert (f"episodes per method: `cilqg` {EPISODES}, `gbsp` {EPISODES - 1}, `cilqr` 2 stored (at most {EPISODES} "
+            "requested), seed 0") in text
+    assert f"| episodes per method | at most {EPISODES} requested; stored: cilqg {EPISODES}, gbsp {EPISODES - 1}, " \
+           "cilqr 2 |" in text
+    assert f"{EPISODES} episodes per method" not in text

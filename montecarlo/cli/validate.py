@@ -13,8 +13,8 @@ from cilqg.interrupts import handling
 from cilqg.problem import METHODS
 
 from ..errors import CampaignAborted, UsageError
-from ..results.sequential import mark_fixed_n
-from ..results.store import Store
+from ..results.sequential import UNTIL_SETTLED, mark_fixed_n
+from ..results.store import Store, episodes_text
 from ..results.weighted import ASYMPTOTIC
 from ..runs.backends import BACKENDS, WORKERS_LOST_GRACE_S
 from ..runs.campaign import DEFAULT_EPISODES, DEFAULT_SEED, MAX_EPISODES, run_campaign
@@ -160,6 +160,14 @@ _IS_ROW_LABELS = ("IS worst pair failure ESS / ESS", "IS worst pair relative SE"
                   "IS any-violation relative SE", "IS proposal")
 
 
+def _episodes(summary):
+    """`episodes_text` of the methods' episodes (failed ones included), none requested until settled."""
+    methods = summary["methods"].values()
+    settled = any((s.get("stopping") or {}).get("rule") == UNTIL_SETTLED for s in methods)
+    return episodes_text({m: s["episodes"] + s["failed_episodes"] for m, s in summary["methods"].items()},
+                         None if settled else summary["episodes"])
+
+
 def format_table(summary):
     """The human-readable report of a `run_campaign` dict: one column per method."""
     methods = list(summary["methods"])
@@ -170,7 +178,7 @@ def format_table(summary):
     widths = [max(len(m), *(len(c) for c in col)) for m, col in zip(methods, cols)]
     target = 1.0 - summary["p"]
     lines = [f"{summary['scenario']}: p = {summary['p']:g} (each step & constraint violated with probability "
-             f"<= {target:.3g}), {summary['episodes']} episodes per method, seed {summary['seed']}"]
+             f"<= {target:.3g}), {_episodes(summary)}, seed {summary['seed']}"]
     if weighted:
         lines.append("estimator: importance sampling (defensive mixture fitted on a crude pilot); every rate, "
                      "interval and verdict below is weighted, intervals asymptotic (CLT)")

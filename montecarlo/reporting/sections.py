@@ -16,7 +16,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..results.stats import PLAN_STARTS, nees_band, start_mix
-from ..results.store import worker_counts, worker_text
+from ..results.store import episodes_text, worker_counts, worker_text
 from .data import constraint_names, sequential_state
 from .derived import cold_solves, per_step_band, progress, solve_values
 from .document import (decided_text, fmt_band, fmt_num, fmt_rate, is_sequential, stopping_text, timed_with_text,
@@ -33,11 +33,12 @@ SECTIONS = ("1. Verdicts and violation rate per step", "2. Sequential test", "3.
 
 
 def _episodes_phrase(meta, data):
-    """``400 episodes per method``, or for an until-settled campaign each method's episodes looked at."""
+    """`episodes_text` of the methods' episodes, or for an until-settled campaign each method's episodes
+    looked at."""
+    counts = {f"`{md.name}`": md.s["episodes"] + md.s["failed_episodes"] for md in data}
     if not any(md.seq is not None for md in data):
-        return f"{meta.get('episodes', '?')} episodes per method"
-    return "episodes per method until settled (section 2): " + ", ".join(
-        f"`{md.name}` {md.s['episodes'] + md.s['failed_episodes']}" for md in data)
+        return episodes_text(counts, meta.get("episodes"))
+    return "episodes per method until settled (section 2): " + ", ".join(f"{m} {n}" for m, n in counts.items())
 
 
 def summary_line(meta, data, store_file, now):
@@ -443,9 +444,11 @@ def _argv(argv):
 
 def _episodes_row(meta, data):
     """Requested (fixed n) or looked at (until settled) and stored episodes per method."""
-    stored = "stored: " + ", ".join(f"{md.name} {len(md.rows) + md.unlooked}" for md in data)
+    counts = [len(md.rows) + md.unlooked for md in data]
+    stored = "stored: " + ", ".join(f"{md.name} {n}" for md, n in zip(data, counts))
     if not any(md.seq is not None for md in data):
-        return f"{meta.get('episodes', '—')} requested; {stored}"
+        uneven = any(n != meta.get("episodes") for n in counts)
+        return f"{'at most ' if uneven else ''}{meta.get('episodes', '—')} requested; {stored}"
     return ("looked at by the until-settled test: " + ", ".join(f"{md.name} {len(md.rows)}" for md in data
                                                                 if md.seq is not None) + f"; {stored}")
 

@@ -122,6 +122,18 @@ def worker_text(counts):
     return shown[0] if len(set(shown)) == 1 else " / ".join(shown)
 
 
+def episodes_text(counts, requested=None):
+    """How many episodes each method has (``counts``: ``{method: episodes, failed ones included}``):
+    ``30 episodes per method`` when all have the run's ``requested`` count (its metadata's
+    ``episodes``, the largest ``--episodes`` asked for), else each method's, ``episodes per method:
+    cilqg 27, cilqg-cl 26 stored (at most 30 requested)``; ``requested`` None: nothing was fixed in
+    advance (until settled)."""
+    if requested is not None and counts and all(n == int(requested) for n in counts.values()):
+        return f"{int(requested)} episodes per method"
+    each = ", ".join(f"{m} {n}" for m, n in counts.items())
+    return f"episodes per method: {each}" + ("" if requested is None else f" stored (at most {requested} requested)")
+
+
 def error_line(error, fallback="error"):
     """The line of a stored traceback that says what went wrong: its last non-blank line
     (``numpy.linalg.LinAlgError: Singular matrix``); ``fallback`` if there is none."""
