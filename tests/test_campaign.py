@@ -1,5 +1,6 @@
 """`cilqg validate` (montecarlo.campaign) and its results store (montecarlo.store), on a cheap scenario."""
 import json
+import re
 import shutil
 
 import numpy as np
@@ -319,3 +320,25 @@ def test_episodes_per_method_say_each_methods_count_when_they_differ(reference, 
     assert f"| episodes per method | at most {EPISODES} requested; stored: cilqg {EPISODES}, gbsp {EPISODES - 1}, " \
            "cilqr 2 |" in text
     assert f"{EPISODES} episodes per method" not in text
+
+
+def test_a_scenario_without_obstacles_says_there_is_nothing_to_test(tmp_path, capsys):
+    """No obstacle, so no state constraint: validate's verdict row and its reason line, and the report
+    (without a warning or a NaN), say there is nothing to test instead of "inconclusive"."""
+    import warnings
+    from conftest import OPEN_ROAD
+    from montecarlo.results.stats import NO_STATE_CONSTRAINTS
+    toml = tmp_path / "open.toml"
+    toml.write_text(OPEN_ROAD)
+    out = tmp_path / "run"
+    assert cli.main(["validate", str(toml), "--methods", "cilqr", "--episodes", "2", "--jobs", "1", "--log", "none",
+                     "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert next(ln for ln in table.splitlines() if ln.startswith("verdict")).split()[1:] == ["no", "verdict"]
+    assert f"cilqr: no verdict: {NO_STATE_CONSTRAINTS}" in table and "inconclusive" not in table
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        assert cli.main(["report", str(out), "--no-screenshots"]) == 0
+    text = (out / "report.md").read_text()
+    assert f"- `cilqr`: {NO_STATE_CONSTRAINTS}." in text and f"**no verdict: {NO_STATE_CONSTRAINTS}**" in text
+    assert not re.search(r"\bnan\b", text) and "| **inconclusive" not in text

@@ -303,3 +303,31 @@ def test_worst_pair_ties_go_to_the_pair_with_most_trials():
     # not a late step one episode reached (whose upper bound would read 95 %)
     v = verdict(np.zeros(4), np.array([500.0, 400.0, 20.0, 1.0]), 0.02)
     assert v["worst"] == (0,) and v["worst_upper"] < 0.1
+
+
+def _constraint_free_arrays(E=3, K=5):
+    """`Store.arrays`-like arrays of ``E`` episodes of ``K - 1`` steps on a road without obstacles:
+    no state constraint (``C = 0``)."""
+    valid = np.ones((E, K), bool)
+    valid[:, 0] = False
+    return {"episodes_ok": np.ones(E, bool), "state_viol": np.zeros((E, K, 0), bool), "valid": valid,
+            "control_viol": np.zeros((E, K, 4), bool), "collision": np.zeros((E, K), bool),
+            "nees": np.full((E, K), 4.0), "solve_ms": np.ones((E, K)), "status": np.full((E, K), "converged", object),
+            "blocked_by": np.full((E, K), "", object), "relaxation": np.full((E, K), np.nan),
+            "start": np.full((E, K), "warm", object), "index": np.arange(E)}
+
+
+def test_a_scenario_without_state_constraints_has_no_verdict_and_says_why():
+    """No obstacle, no pair to test: not "inconclusive" (whatever more episodes), but no verdict with
+    the reason, crude and weighted alike."""
+    from montecarlo.results.stats import NO_STATE_CONSTRAINTS
+    from montecarlo.results.weighted import weighted_summary
+    a = _constraint_free_arrays()
+    s = summarize(**{k: a[k] for k in ("episodes_ok", "state_viol", "valid", "control_viol", "collision", "nees",
+                                       "solve_ms")}, p=0.98, state_names=[])
+    assert s["verdict"] is None and s["verdict_detail"]["verdict"] is None and s["verdict_detail"]["pairs"] == 0
+    assert s["no_verdict"] == NO_STATE_CONSTRAINTS and "no obstacle" in NO_STATE_CONSTRAINTS
+    assert s["per_step"]["violation_rate"] == [None] * 5 and s["episodes"] == 3
+    proposal = {"components": 1, "alpha0": 0.1, "aimed": [], "left_out": 0.0, "pilot": {"episodes": 20}}
+    w = weighted_summary(a, (np.arange(3), np.zeros(3), np.zeros(3, int)), 0.98, [], proposal)
+    assert w["verdict"] is None and w["no_verdict"] == NO_STATE_CONSTRAINTS

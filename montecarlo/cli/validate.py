@@ -187,8 +187,8 @@ def format_table(summary):
     for r, label in enumerate(labels):
         lines.append("  ".join([label.ljust(w0)] + [col[r].rjust(w) for col, w in zip(cols, widths)]).rstrip())
     failed = [(m, s) for m, s in summary["methods"].items() if s["failed_episodes"]]
-    refused = [(m, s["no_verdict"]) for m, s in summary["methods"].items()
-               if weighted and s["verdict"] is None and s.get("no_verdict")]
+    refused = [(m, s["no_verdict"]) for m, s in summary["methods"].items()   # all failed: said below
+               if s["verdict"] is None and s.get("no_verdict") and (weighted or s["episodes"])]
     if failed or refused:
         lines.append("")
     for m, why in refused:

@@ -15,7 +15,7 @@ The trajectory fan is `montecarlo.reporting.fan`.  matplotlib is imported inside
 import numpy as np
 from scipy.stats import chi2
 
-from ..results.stats import clopper_pearson, nees_band, statuses_seen
+from ..results.stats import NO_STATE_CONSTRAINTS, clopper_pearson, nees_band, statuses_seen
 from .derived import per_step_band, solve_values
 from .document import fmt_band, fmt_num
 from .style import RC, TARGET_COLOR, VIOLATION_COLOR, pyplot, save_png
@@ -43,10 +43,11 @@ def _grid(plt, n, panel_w=6.0, panel_h=3.4, sharex=True, sharey=True):
 
 
 def _empty_note(ax, md):
-    """Say so in the panel when the method has no successful episode."""
-    if not md.ok.any():
-        ax.text(0.5, 0.5, f"no successful episode ({len(md.ok)} failed)", ha="center", va="center",
-                transform=ax.transAxes, color="0.3")
+    """Say so in the panel when the method has no successful episode, or no state constraint."""
+    note = (f"no successful episode ({len(md.ok)} failed)" if not md.ok.any() else
+            NO_STATE_CONSTRAINTS if md.margins.shape[2] == 0 else None)
+    if note:
+        ax.text(0.5, 0.5, note, ha="center", va="center", transform=ax.transAxes, color="0.3")
 
 
 def plot_violation(data, p, dt, path):
@@ -60,7 +61,7 @@ def plot_violation(data, p, dt, path):
         for md, ax in zip(data, axes):
             n, rate, lo, hi, upper = per_step_band(md.s)
             t = step_times(len(n), dt)
-            has = n > 0
+            has = (n > 0) & np.isfinite(rate)
             ax.fill_between(t[has], lo[has], hi[has], color=md.color, alpha=0.22, lw=0, step="mid")
             ax.step(t[has], upper[has], where="mid", color=md.color, ls="--", lw=1.1)
             ax.step(t[has], rate[has], where="mid", color=md.color, lw=1.8)
@@ -72,7 +73,7 @@ def plot_violation(data, p, dt, path):
                 k = sv["worst_step"]
                 ax.plot([k * dt], [sv["max_rate"]], "o", color="k", ms=4, zorder=5)
                 worst = f"; worst pair {sv['worst_constraint']} @ k={k}: {sv['max_rate']:.3f}"
-            ax.set_title(f"{md.label}: {md.s['verdict']} ({md.s['episodes']} episodes{worst})")
+            ax.set_title(f"{md.label}: {md.s['verdict'] or 'no verdict'} ({md.s['episodes']} episodes{worst})")
             ax.set_xlabel("time t = k·dt [s]")
             ax.set_ylabel("violation rate [-]")
             ymax = 2.0 * target

@@ -15,7 +15,7 @@ import shlex
 import numpy as np
 from scipy.stats import chi2
 
-from ..results.stats import PLAN_STARTS, nees_band, start_mix
+from ..results.stats import NO_STATE_CONSTRAINTS, PLAN_STARTS, nees_band, start_mix
 from ..results.store import episodes_text, worker_counts, worker_text
 from .data import constraint_names, sequential_state
 from .derived import cold_solves, per_step_band, progress, solve_values
@@ -102,9 +102,10 @@ def section_verdicts(doc, meta, data, scenario, rel):
     items = []
     for md in data:
         n, rate, lo, hi, upper = per_step_band(md.s)
-        has = n > 0
+        has = (n > 0) & np.isfinite(rate)
         if not np.any(has):
-            items.append(f"`{md.name}`: no steps recorded.")
+            none = NO_STATE_CONSTRAINTS if md.margins.shape[2] == 0 else "no steps recorded"
+            items.append(f"`{md.name}`: {none}.")
             continue
         above = int(np.sum(has & (rate > target)))
         items.append(f"`{md.name}`: max per-step rate {np.nanmax(rate[has]):.4f}; {above} of {int(has.sum())} steps "

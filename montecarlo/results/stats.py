@@ -12,6 +12,8 @@ from scipy.stats import beta, chi2
 from cilqg.problem import PLAN_STARTS  # where a replan's plan comes from; "" in a fallback, not counted
 
 _SIDES = ("two", "upper", "lower")
+#: Why a method of a scenario without obstacles has no verdict: it has no state chance constraint.
+NO_STATE_CONSTRAINTS = "no state constraint to test (the scenario has no obstacle)"
 _MAX_SETTLE = 10**9
 
 
@@ -275,7 +277,8 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
     """One method's campaign summary (see the module docstring).  Failed episodes
     (``episodes_ok = False``) are dropped before anything else; a pair ``(k, i)`` has
     ``trials[k] = #episodes reaching step k`` and ``counts[k, i] = #those violating i at k``;
-    the verdict tests ``counts/trials`` against ``target = 1 - p`` with family-wise ``confidence``.
+    the verdict tests ``counts/trials`` against ``target = 1 - p`` with family-wise ``confidence``
+    (None, and ``no_verdict`` says why, without a measured episode or without a state constraint).
     ``status`` (the per-step planner statuses, optional) adds ``replans``, their `replan_mix`, and
     ``violations_by_replan`` (`violations_by_replan`);
     ``blocked_by`` (per step, the obstacle the plan did not get past, or ``""``) adds
@@ -325,7 +328,9 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
 
     n_steps = int(valid.sum())
     n_violating = int(sv.any(axis=(1, 2)).sum())
-    if E == 0:  # nothing was measured: there is no verdict to give, not an inconclusive one
+    # nothing was measured, or nothing to test: there is no verdict to give, not an inconclusive one
+    why = f"no measured episode ({int((~ok).sum())} failed)" if E == 0 else NO_STATE_CONSTRAINTS if C == 0 else None
+    if why:
         vd["verdict"] = None
     return {
         "episodes": int(E),
@@ -341,7 +346,7 @@ def summarize(episodes_ok, state_viol, valid, control_viol, collision, nees, sol
         **replans,
         "verdict": vd["verdict"],
         "verdict_detail": vd,
-        **({"no_verdict": f"no measured episode ({int((~ok).sum())} failed)"} if E == 0 else {}),
+        **({"no_verdict": why} if why else {}),
         "per_step": _per_step(counts, trials, nees, valid, confidence),
     }
 

@@ -27,7 +27,7 @@ worst_pair, any, proposal}`` (the full `is_estimate` dicts of the worst pair and
 import numpy as np
 
 from .rare import INSUFFICIENT, MAX_RELATIVE_SE, MIN_FAILURE_ESS, is_estimate
-from .stats import SUMMARIZE_KEYS, method_summary, rate_intervals, sidak, summarize
+from .stats import NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, method_summary, rate_intervals, sidak, summarize
 
 __all__ = ["weighted_summary", "is_weighted", "method_weighted_summary", "run_summary", "ASYMPTOTIC"]
 
@@ -101,8 +101,8 @@ def weighted_summary(arrays, weights, p, state_names, proposal, confidence=0.95)
                       "proposal": {key: proposal.get(key) for key in ("components", "alpha0", "aimed", "left_out",
                                                                       "pilot")}}
     s["stopping"] = {"rule": "fixed-n", "decided_at_episode": None}
-    if E < 2:
-        s.update(verdict=None, no_verdict=f"{E} measured episode(s): {INSUFFICIENT}")
+    if E < 2 or C == 0:
+        s.update(verdict=None, no_verdict=NO_STATE_CONSTRAINTS if C == 0 else f"{E} measured episode(s): {INSUFFICIENT}")
         s["verdict_detail"].update(verdict=None, interval=ASYMPTOTIC)
         return s
 

@@ -302,7 +302,7 @@ def _method_result(store, method, scenario, meta):
     s = run_summary(store, method, meta, scenario)
     first = store.failures(method, limit=1)
     s["first_error"] = first[0][2] if first else None
-    if s["verdict"] is None and (not weighted or not s["episodes"]):
+    if s["verdict"] is None and not s["episodes"]:
         s["no_verdict"] = (f"all {s['failed_episodes']} episodes failed: {s['first_error']}" if s["failed_episodes"]
                            else "no episode stored")
     return s
