@@ -15,8 +15,8 @@ import shlex
 import numpy as np
 from scipy.stats import chi2
 
-from ..results.stats import PLAN_STARTS, nees_band, start_mix
-from ..results.store import worker_counts, worker_text
+from ..results.stats import NO_STATE_CONSTRAINTS, PLAN_STARTS, nees_band, start_mix
+from ..results.store import episodes_text, worker_counts, worker_text
 from .data import constraint_names, sequential_state
 from .derived import cold_solves, per_step_band, progress, solve_values
 from .document import (decided_text, fmt_band, fmt_num, fmt_rate, is_sequential, stopping_text, timed_with_text,
@@ -33,11 +33,12 @@ SECTIONS = ("1. Verdicts and violation rate per step", "2. Sequential test", "3.
 
 
 def _episodes_phrase(meta, data):
-    """``400 episodes per method``, or for an until-settled campaign each method's episodes looked at."""
+    """`episodes_text` of the methods' episodes, or for an until-settled campaign each method's episodes
+    looked at."""
+    counts = {f"`{md.name}`": md.s["episodes"] + md.s["failed_episodes"] for md in data}
     if not any(md.seq is not None for md in data):
-        return f"{meta.get('episodes', '?')} episodes per method"
-    return "episodes per method until settled (section 2): " + ", ".join(
-        f"`{md.name}` {md.s['episodes'] + md.s['failed_episodes']}" for md in data)
+        return episodes_text(counts, meta.get("episodes"))
+    return "episodes per method until settled (section 2): " + ", ".join(f"{m} {n}" for m, n in counts.items())
 
 
 def summary_line(meta, data, store_file, now):
@@ -70,7 +71,8 @@ def section_verdicts(doc, meta, data, scenario, rel):
         worst = "—" if sv["worst_step"] is None else (f"{sv['worst_constraint']} @ k={sv['worst_step']}: "
                                                       f"{fmt_num(sv['max_rate'])}")
         rows.append((f"`{md.name}`", E, s["failed_episodes"],
-                     fmt_rate(ev["violations"], E, ev["rate"], ev["lower95"], ev["upper95"]),
+                     fmt_rate(ev["violations"], E, ev["rate"], ev["lower95"], ev["upper95"],
+                              weighted=(s.get("estimator") or {}).get("name") == "is"),
                      fmt_num(s["time_average_violation"]), worst, fmt_num(sv["max_rate_upper95"]),
                      (f"{fmt_num(vd['worst_upper'])} ({'anytime-valid, Bonferroni' if is_sequential(s) else 'Šidák'} "
                       f"over {vd['pairs']} pairs)" if vd["worst_upper"] is not None else "—"),
@@ -100,9 +102,10 @@ def section_verdicts(doc, meta, data, scenario, rel):
     items = []
     for md in data:
         n, rate, lo, hi, upper = per_step_band(md.s)
-        has = n > 0
+        has = (n > 0) & np.isfinite(rate)
         if not np.any(has):
-            items.append(f"`{md.name}`: no steps recorded.")
+            none = NO_STATE_CONSTRAINTS if md.margins.shape[2] == 0 else "no steps recorded"
+            items.append(f"`{md.name}`: {none}.")
             continue
         above = int(np.sum(has & (rate > target)))
         items.append(f"`{md.name}`: max per-step rate {np.nanmax(rate[has]):.4f}; {above} of {int(has.sum())} steps "
@@ -442,9 +445,11 @@ def _argv(argv):
 
 def _episodes_row(meta, data):
     """Requested (fixed n) or looked at (until settled) and stored episodes per method."""
-    stored = "stored: " + ", ".join(f"{md.name} {len(md.rows) + md.unlooked}" for md in data)
+    counts = [len(md.rows) + md.unlooked for md in data]
+    stored = "stored: " + ", ".join(f"{md.name} {n}" for md, n in zip(data, counts))
     if not any(md.seq is not None for md in data):
-        return f"{meta.get('episodes', '—')} requested; {stored}"
+        uneven = any(n != meta.get("episodes") for n in counts)
+        return f"{'at most ' if uneven else ''}{meta.get('episodes', '—')} requested; {stored}"
     return ("looked at by the until-settled test: " + ", ".join(f"{md.name} {len(md.rows)}" for md in data
                                                                 if md.seq is not None) + f"; {stored}")
 
