@@ -275,7 +275,7 @@ def test_a_resume_asking_for_fewer_episodes_says_the_run_keeps_them_all(referenc
     captured = capsys.readouterr()
     head = captured.err.splitlines()
     assert "x 3 episodes, 0 to run (6 of them already stored)" in head[0]
-    assert head[1] == (f"--episodes 3 is below the {2 * EPISODES} episode(s) this run holds of cilqg, gbsp: none is "
+    assert head[1] == (f"--episodes 3 is below the {2 * EPISODES} episodes this run holds of cilqg, gbsp: none is "
                        "removed, and the summary counts them all")
     assert all(m["episodes"] == EPISODES for m in json.loads(captured.out)["methods"].values())
     assert rows(run) == rows(reference[0])

@@ -99,7 +99,7 @@ def test_all_episodes_failed_gives_no_verdict_and_exit_1(scenario_file, tmp_path
     verdict_row = next(ln for ln in table.splitlines() if ln.startswith("verdict"))
     assert verdict_row.split()[1:] == ["no", "verdict", "no", "verdict"] and "inconclusive" not in table
     failed_row = next(ln for ln in table.splitlines() if ln.startswith("failed"))
-    assert failed_row.split()[1:] == ["3", "ALL", "3", "ALL"]
+    assert failed_row.split()[1:] == ["all", "3", "all", "3"]
     assert "cilqr: 3 of 3 episodes FAILED (no verdict); first error: RuntimeError: injected sensor failure" in table
 
 
@@ -461,7 +461,7 @@ def test_jobs_clamped_to_the_work(scenario_file, tmp_path, monkeypatch, capsys):
                      "--out", str(tmp_path / "run"), "--json"]) == 0
     captured = capsys.readouterr()
     assert json.loads(captured.out)["jobs"] == 2 and started == [2]
-    assert "--jobs 16 clamped to 2 (2 episode(s) to run)" in captured.err
+    assert "--jobs 16 clamped to 2 (2 episodes to run)" in captured.err
     res = run_campaign(scenario_file, "gbsp", 1, 16, 0, tmp_path / "one", progress=False)
     assert res["jobs"] == 1 and started == [2]  # a single episode runs in this process
 
@@ -520,7 +520,7 @@ def test_committed_count_comes_from_the_store(scenario_file, tmp_path, monkeypat
     with pytest.raises(KeyboardInterrupt):
         run_campaign(scenario_file, "gbsp", 6, 1, 0, out, progress=False)
     err = capsys.readouterr().err
-    assert "3 episode(s) of this run committed, 3/6 in the store" in err
+    assert "3 episodes of this run committed, 3/6 in the store" in err
     assert len(rows(out)[0]) == 3
 
 

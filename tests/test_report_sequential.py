@@ -166,7 +166,7 @@ def test_episodes_after_the_last_look_are_left_out(seq_run, tmp_path):
     with Store(run) as st:
         st.write_episode(EpisodeResult(method="cilqr", index=MAX_EPISODES + 5, status=EPISODE_ERROR, error="boom"))
     text = report.write_report(run, fmt="html", screenshots=False).read_text(encoding="utf-8")
-    assert "1 stored episode(s) after the last look are left out" in text
+    assert "1 stored episode after the last look is left out" in text
     assert re.findall(r"<h2>(.*?)</h2>", text) == list(report.SECTIONS)
     html_plot = f"{report.PLOT_DIRNAMES['html']}/{report.SEQUENTIAL_PLOT_FILES['sequential']}"
     assert f'<img src="{html_plot}"' in text and (run / html_plot).is_file()

@@ -19,6 +19,7 @@ from ..runs.backends import BACKENDS, WORKERS_LOST_GRACE_S
 from ..runs.campaign import DEFAULT_EPISODES, DEFAULT_SEED, MAX_EPISODES, run_campaign
 from ..runs.importance import ESTIMATORS, MIN_PILOT, check_estimator_name
 from ..runs.sequential import DEFAULT_BATCH, DEFAULT_MAX_EPISODES, run_until_settled, stops_when_settled
+from ..words import counted
 from .jsonout import json_text
 
 EXIT_SIGTERM = 128 + signal.SIGTERM
@@ -60,8 +61,8 @@ def _cells(s):
     failed, total = s["failed_episodes"], s["episodes"] + s["failed_episodes"]
     return [
         f"{total}",
-        "0" if not failed else f"{failed} ALL" if failed == total else f"{failed} FAILED",
-        "-" if sv["max_rate"] is None else f"{_pct(sv['max_rate'])} (U95 {_pct(sv['max_rate_upper95'])})",
+        "0" if not failed else f"all {failed}" if failed == total else f"{failed} of {total}",
+        "-" if sv["max_rate"] is None else f"{_pct(sv['max_rate'])} (uncorrected U95 {_pct(sv['max_rate_upper95'])})",
         worst,
         "-" if ev["rate"] is None else f"{_pct(ev['rate'], 1)} [{_pct(ev['lower95'], 1)}, {_pct(ev['upper95'], 1)}]",
         _pct(s["collision_rate"]),
@@ -199,7 +200,7 @@ def format_table(summary):
         lines.append(f"{m}: {s['failed_episodes']} of {total} episodes FAILED ({what}); first error: "
                      f"{s['first_error']}")
     rate = summary.get("episodes_per_s")
-    lines += ["", f"run dir: {summary['run_dir']}  ({summary['episodes_run']} episodes run in "
+    lines += ["", f"run dir: {summary['run_dir']}  ({counted(summary['episodes_run'], 'episode')} run in "
                   f"{summary['elapsed_s']:.1f} s" + (f", {rate:.2f} episodes/s)" if rate else ")")]
     return "\n".join(lines)
 
@@ -225,7 +226,7 @@ def nothing_measured(summary):
     failed = sum(s["failed_episodes"] for s in methods.values())
     first = next(((m, s["first_error"]) for m, s in methods.items() if s["first_error"]), None)
     tail = f"; first error ({first[0]}): {first[1]}" if first else ""
-    return f"no episode could be measured, no verdict: all {failed} episode(s) of {', '.join(methods)} failed{tail}"
+    return f"no episode could be measured, no verdict: all {counted(failed, 'episode')} of {', '.join(methods)} failed{tail}"
 
 
 def add_validate_arguments(p):

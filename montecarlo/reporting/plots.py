@@ -16,6 +16,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..results.stats import NO_STATE_CONSTRAINTS, clopper_pearson, nees_band, statuses_seen
+from ..words import counted
 from .derived import per_step_band, solve_values
 from .document import fmt_band, fmt_num
 from .style import RC, TARGET_COLOR, VIOLATION_COLOR, pyplot, save_png
@@ -225,7 +226,7 @@ def plot_solve(data, paper, path):
             if hi > cap:   # a few extreme outliers (e.g. kernel compilation) would squash the histogram
                 n_out = int(np.sum(allv > cap))
                 hi = cap
-                cut_note = f"; {n_out} replan(s) above {cap:.0f} ms not shown"
+                cut_note = f"; {counted(n_out, 'replan')} above {cap:.0f} ms not shown"
             if paper is not None:
                 lo, hi = min(lo, paper[0]), max(hi, paper[0])
             bins = np.logspace(np.log10(lo * 0.9), np.log10(hi * 1.1), 45)

@@ -17,6 +17,7 @@ from scipy.stats import chi2
 
 from ..results.stats import NO_STATE_CONSTRAINTS, PLAN_STARTS, nees_band, start_mix
 from ..results.store import episodes_text, worker_counts, worker_text
+from ..words import counted
 from .data import constraint_names, sequential_state
 from .derived import cold_solves, per_step_band, progress, solve_values
 from .document import (decided_text, fmt_band, fmt_num, fmt_rate, is_sequential, stopping_text, timed_with_text,
@@ -180,8 +181,8 @@ def section_sequential(doc, data, state, tracks, rel):
           "look. Numbers: the stored history of each look (`sequential` in the run metadata), the bands recomputed "
           "from the stored episodes.")
     notes = [f"`{md.name}`: fixed n (not part of the until-settled test)" for md in data if md.seq is None]
-    notes += [f"`{md.name}`: {md.unlooked} stored episode(s) after the last look are left out of this report"
-              for md in seq if md.unlooked]
+    notes += [f"`{md.name}`: {counted(md.unlooked, 'stored episode')} after the last look "
+              f"{'is' if md.unlooked == 1 else 'are'} left out of this report" for md in seq if md.unlooked]
     if notes:
         doc.ul(notes)
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from .rare import INSUFFICIENT, MAX_RELATIVE_SE, MIN_FAILURE_ESS, is_estimate
 from .stats import NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, method_summary, rate_intervals, sidak, summarize
+from ..words import counted
 
 __all__ = ["weighted_summary", "is_weighted", "method_weighted_summary", "run_summary", "ASYMPTOTIC"]
 
@@ -48,7 +49,7 @@ def _weighted_mean(x, mask, w):
 
 def _refusal(worst, est, failed):
     if failed:
-        return f"{failed} episode(s) failed (leaving them out can bias the estimate); {INSUFFICIENT}"
+        return f"{counted(failed, 'episode')} failed (leaving them out can bias the estimate); {INSUFFICIENT}"
     if worst is None:
         return f"no weighted episode violated any constraint; {INSUFFICIENT}"
     rel = "-" if est["relative_se"] is None else f"{100 * est['relative_se']:.1f} %"
@@ -102,7 +103,7 @@ def weighted_summary(arrays, weights, p, state_names, proposal, confidence=0.95)
                                                                       "pilot")}}
     s["stopping"] = {"rule": "fixed-n", "decided_at_episode": None}
     if E < 2 or C == 0:
-        s.update(verdict=None, no_verdict=NO_STATE_CONSTRAINTS if C == 0 else f"{E} measured episode(s): {INSUFFICIENT}")
+        s.update(verdict=None, no_verdict=NO_STATE_CONSTRAINTS if C == 0 else f"{counted(E, 'measured episode')}: {INSUFFICIENT}")
         s["verdict_detail"].update(verdict=None, interval=ASYMPTOTIC)
         return s
 

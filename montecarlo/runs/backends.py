@@ -17,6 +17,7 @@ import warnings
 from joblib import Parallel, delayed, parallel_config
 
 from ..errors import UsageError
+from ..words import counted
 from .worker import run_task, watch_parent
 
 __all__ = ["BACKENDS", "MAX_BATCH", "THREAD_VARS", "WORKERS_LOST_GRACE_S", "batches", "batch_size",
@@ -137,7 +138,7 @@ class _WorkerWatch:
             return
         if n > 0:
             if self.lost_since is not None:
-                self.say(f"Dask: {n} worker(s) back on {self.backend.address}; continuing")
+                self.say(f"Dask: {counted(n, 'worker')} back on {self.backend.address}; continuing")
                 self.lost_since = None
             return
         if self.lost_since is None:

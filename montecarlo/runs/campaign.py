@@ -65,6 +65,7 @@ from ..records import EPISODE_OK
 from ..results.store import Store, has_store, store_path
 from ..results.weighted import is_weighted, run_summary
 from ..warmup import warm_up
+from ..words import counted
 from .backends import (BACKENDS, DaskBackend, batch_size, batches, iter_inprocess, iter_loky, parse_workers_lost,
                        usable_cores)
 from .importance import check_estimator, meta_value, prepare_aims, save_aims
@@ -211,7 +212,7 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
     jobs = max(1, min(wanted, cores, n_pending))
     note = None
     if jobs_arg is not None and jobs < jobs_arg and not scheduler:
-        why = f"{n_pending} episode(s) to run" if n_pending <= cores else f"{cores} usable cores"
+        why = f"{counted(n_pending, 'episode')} to run" if n_pending <= cores else f"{cores} usable cores"
         note = f"--jobs {jobs_arg} clamped to {jobs} ({why})"
     return {"scenario": scenario, "sha": sha, "methods": methods, "episodes": episodes, "jobs": jobs,
             "jobs_arg": jobs_arg, "jobs_note": note, "seed": seed, "run_dir": run_dir, "stored": stored,
@@ -341,11 +342,12 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
              for m, idx in batches({m: v for m, v in pending.items() if v}, size)]
 
     if announce:
-        where = "in-process" if in_process else f"{workers} {backend} workers"
-        print(f"validate {scenario.name}: {len(methods)} method(s) x {episodes} episodes, {n_pending} to run "
+        where = "in-process" if in_process else counted(workers, f"{backend} worker")
+        print(f"validate {scenario.name}: {counted(len(methods), 'method')} x {counted(episodes, 'episode')}, "
+              f"{n_pending} to run "
               f"({n_total - n_pending} of them already stored), {where}; run dir {run_dir}", file=sys.stderr)
         if stored_before > n_total - n_pending:   # a resume asking for fewer episodes than the run holds
-            print(f"--episodes {episodes} is below the {stored_before} episode(s) this run holds of "
+            print(f"--episodes {episodes} is below the {counted(stored_before, 'episode')} this run holds of "
                   f"{', '.join(methods)}: none is removed, and the summary counts them all", file=sys.stderr)
     bar = Progress(n_total, n_total - n_pending, workers=1 if in_process else min(workers, len(tasks)),
                    enabled=progress and sys.stderr.isatty())
@@ -384,7 +386,8 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
     committed = stored_now - stored_before
     if interrupted is not None or crashed is not None:
         what = "interrupted" if interrupted is not None else f"stopped: {type(crashed).__name__}: {crashed}"
-        msg = (f"campaign {what}; {committed} episode(s) of this run committed, {stored_now}/{n_total} in the store "
+        msg = (f"campaign {what}; {counted(committed, 'episode')} of this run committed, {stored_now}/{n_total} in the "
+               f"store "
                f"{store.path}; resume with: {_resume_hint(scenario_arg, plan, backend, scheduler)}")
         if interrupted is not None:
             print(msg, file=sys.stderr)
