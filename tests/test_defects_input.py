@@ -357,3 +357,19 @@ def test_replay_viewer_that_cannot_start_is_an_error(logged_run, empty_cwd, monk
     rc, out, lines = run_cli(["replay", logged_run], capsys)
     assert_one_line_error(rc, lines, "cannot start the Rerun viewer")
     assert str(logged_run / "episodes") in lines[0] and out == ""
+
+
+# ----------------------------------------------------------------------------- record's folder
+def test_record_into_a_campaign_folder_is_refused(logged_run, tmp_path, capsys):
+    """``record --out`` naming a campaign's folder would replace recordings its store points to
+    (with an episode of another seed or scenario): one line naming --out, nothing touched."""
+    run = tmp_path / "run"
+    shutil.copytree(logged_run, run)
+    before = {p.name: p.read_bytes() for p in (run / "episodes").iterdir()}
+    rc, out, lines = run_cli(["record", "two-static", "--method", "cilqr", "--episode", "1", "--seed", "7",
+                              "--out", run], capsys)
+    assert_one_line_error(rc, lines, f"--out {run}: holds a campaign store (campaign.sqlite)")
+    assert "a record folder is separate from a campaign's" in lines[0] and out == ""
+    assert {p.name: p.read_bytes() for p in (run / "episodes").iterdir()} == before
+    assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in logged_run.iterdir())
+

@@ -19,7 +19,8 @@ def add_record_arguments(p):
     p.add_argument("--method", required=True, help="the method whose episode is re-run")
     p.add_argument("--episode", type=int, required=True, help="episode index in the campaign")
     p.add_argument("--seed", type=int, required=True, help="the campaign's --seed")
-    p.add_argument("--out", default=None, help="folder (default logs/record-<scenario>); files go to OUT/episodes/")
+    p.add_argument("--out", default=None, help="folder (default logs/record-<scenario>), not a campaign's; files go "
+                                               "to OUT/episodes/")
     p.add_argument("--proposal", default=None, metavar="FILE",
                    help="an --estimator is campaign's proposal-<method>.json: re-run the episode as that campaign "
                         "drew it (its importance-sampled noise)")

@@ -10,8 +10,9 @@ campaign's seed, and the re-recorded episode equals the campaign's rows for it.
 """
 from pathlib import Path
 
+from ..errors import UsageError
 from ..loop.episode import run_episode
-from ..results.store import Store, has_store
+from ..results.store import STORE_FILENAME, Store, has_store
 from ..files import writable_folder
 from .recorders import episode_basename, episode_dir, record_episode
 
@@ -52,9 +53,14 @@ def recorded_episodes(run_dir, method=None):
 def rerecord(scenario, method, index, seed, out, streams=None, seed_info=None):
     """Run episode ``index`` of ``method`` and write its ``.mcap`` and ``.rrd`` under ``out``;
     returns ``(result, {format: path})`` (no files when the episode failed).  An ``out`` that
-    cannot be written is a `UsageError`, raised before the episode runs.  ``streams``: the noise of
-    an importance-sampled episode (`montecarlo.runs.rare.weighted_streams`), ``seed_info`` what
-    the recording says of it besides the seed and index."""
+    cannot be written, or that holds a campaign store (whose recordings the store points to: a
+    re-recorded episode of another seed or scenario would replace them), is a `UsageError`, raised
+    before the episode runs.  ``streams``: the noise of an importance-sampled episode
+    (`montecarlo.runs.rare.weighted_streams`), ``seed_info`` what the recording says of it besides
+    the seed and index."""
+    if has_store(out):
+        raise UsageError(f"--out {out}: holds a campaign store ({STORE_FILENAME}); a record folder is separate "
+                         "from a campaign's, choose another --out")
     writable_folder(out, "--out")
     result = run_episode(scenario, method, index, seed, keep_plans=True, streams=streams)
     if result.status != "ok":
