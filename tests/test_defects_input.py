@@ -373,3 +373,16 @@ def test_record_into_a_campaign_folder_is_refused(logged_run, tmp_path, capsys):
     assert {p.name: p.read_bytes() for p in (run / "episodes").iterdir()} == before
     assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in logged_run.iterdir())
 
+
+def test_record_default_folder_is_a_safe_name_inside_logs(empty_cwd, tmp_path, capsys):
+    """A scenario named ``../evil name`` records into ``logs/record-evil_name`` (the name cleaned as
+    validate's run folder's is), not beside ``logs/``."""
+    text = re.sub(r"(?m)^horizon = 50\b", "horizon = 20", TWO_STATIC)
+    text = re.sub(r"(?m)^steps = \d+\b", "steps = 4", text)
+    scenario = tmp_path / "evil.toml"
+    scenario.write_text(mutate('name = "two-static"', 'name = "../evil name"', text))
+    rc, out, lines = run_cli(["record", scenario, "--method", "cilqr", "--episode", "0", "--seed", "0"], capsys)
+    assert (rc, lines) == (0, []), out
+    assert sorted(str(p.relative_to(empty_cwd)) for p in empty_cwd.rglob("*")) == [
+        "logs", "logs/record-evil_name", "logs/record-evil_name/episodes",
+        "logs/record-evil_name/episodes/cilqr-0.mcap", "logs/record-evil_name/episodes/cilqr-0.rrd"]

@@ -10,6 +10,7 @@ from ..recording.catalog import recorded_episodes, rerecord
 from ..recording.viewer import ScreenshotUnavailable, open_viewer, screenshot
 from ..runs.importance import read_proposal
 from ..runs.rare import weighted_streams
+from ..runs.rundir import safe_component
 from ..warmup import warm_up
 
 
@@ -19,8 +20,8 @@ def add_record_arguments(p):
     p.add_argument("--method", required=True, help="the method whose episode is re-run")
     p.add_argument("--episode", type=int, required=True, help="episode index in the campaign")
     p.add_argument("--seed", type=int, required=True, help="the campaign's --seed")
-    p.add_argument("--out", default=None, help="folder (default logs/record-<scenario>), not a campaign's; files go "
-                                               "to OUT/episodes/")
+    p.add_argument("--out", default=None, help="folder (default logs/record-<scenario>, the name made a safe folder "
+                                               "name), not a campaign's; files go to OUT/episodes/")
     p.add_argument("--proposal", default=None, metavar="FILE",
                    help="an --estimator is campaign's proposal-<method>.json: re-run the episode as that campaign "
                         "drew it (its importance-sampled noise)")
@@ -38,7 +39,7 @@ def run_record(args):
         aim = read_proposal(args.proposal, sc)
         ws = weighted_streams(sc, aim.proposal, args.seed, args.episode)
         streams, info = ws.streams, {"proposal_sha256": aim.sha256, "component": int(ws.component)}
-    out = Path(args.out) if args.out else Path("logs") / f"record-{sc.name}"
+    out = Path(args.out) if args.out else Path("logs") / f"record-{safe_component(sc.name)}"
     warm_up(sc.problem(), method)  # the recording's solve times leave out loading the kernels
     t0 = time.perf_counter()
     try:
