@@ -14,7 +14,7 @@ from montecarlo.runs import importance
 from montecarlo.runs.campaign import run_campaign
 from montecarlo.results.store import Store
 from montecarlo.runs.importance import read_proposal
-from montecarlo.runs.rare import weighted_streams
+from montecarlo.runs.rare import noise_dim, noise_layout, weighted_streams
 from scenarios.loader import load
 
 from conftest import SHORT_GAP
@@ -235,7 +235,7 @@ def test_record_with_the_proposal_replays_the_weighted_episode(weighted, gap_fil
     assert [r[1] for r in rows] == [4]
     # the recorded episode is the campaign's: the same true states step by step (crude noise would differ)
     sc = load(gap_file)
-    ws = weighted_streams(sc, read_proposal(proposal, sc).proposal, 0, 4)
+    ws = weighted_streams(sc, read_proposal(proposal, sc, "cilqg").proposal, 0, 4)
     again = run_episode(sc, "cilqg", 4, 0, streams=ws.streams)
     crude = run_episode(sc, "cilqg", 4, 0)
     got = np.array([s.true_state for s in again.steps])
@@ -246,7 +246,10 @@ def test_record_with_the_proposal_replays_the_weighted_episode(weighted, gap_fil
 
 
 @pytest.mark.parametrize("content, needle", [(None, "cannot read it"), ("{}", "not a saved importance-sampling"),
-                                             ('{"shifts": [[0.0, 1.0]], "alphas": [1.0]}', "noise inputs")])
+                                             ('{"method": "cilqg"}', "not a saved importance-sampling"),
+                                             ('{"shifts": [[0.0, 1.0]], "alphas": [1.0]}', "not a saved importance"),
+                                             ('{"method": "cilqg", "shifts": [[0.0, 1.0]], "alphas": [1.0]}',
+                                              "noise inputs")])
 def test_record_with_a_bad_proposal_is_one_line_and_exit_2(gap_file, tmp_path, capsys, content, needle):
     path = tmp_path / "proposal.json"
     if content is not None:
@@ -255,4 +258,19 @@ def test_record_with_a_bad_proposal_is_one_line_and_exit_2(gap_file, tmp_path, c
                    "--out", str(tmp_path / "rec"), "--proposal", str(path)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and needle in err[0] and "--proposal" in err[0], err
+    assert not (tmp_path / "rec").exists()
+
+
+def test_record_with_another_methods_proposal_is_one_line_and_exit_2(gap_file, tmp_path, capsys):
+    """A proposal is fitted on one method's pilot: ``record --method cilqg`` with cilqr's is refused,
+    one line naming --proposal, nothing recorded."""
+    d = noise_dim(noise_layout(load(gap_file)))
+    path = tmp_path / "proposal-cilqr.json"
+    path.write_text(json.dumps({"format": 1, "method": "cilqr", "alphas": [0.1, 0.9],
+                                "shifts": [[0.0] * d, [0.5] * d]}))
+    rc = cli.main(["record", gap_file, "--method", "cilqg", "--episode", "0", "--seed", "0",
+                   "--out", str(tmp_path / "rec"), "--proposal", str(path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert err[0] == f"cilqg: error: --proposal {str(path)!r}: a proposal for cilqr, not cilqg"
     assert not (tmp_path / "rec").exists()

@@ -111,16 +111,19 @@ def proposal_path(run_dir, method):
     return Path(run_dir) / f"proposal-{safe_component(method)}.json"
 
 
-def read_proposal(path, scenario, flag="--proposal"):
+def read_proposal(path, scenario, method, flag="--proposal"):
     """The `Aim` saved at ``path`` (a ``proposal-<method>.json`` of an ``--estimator is`` run), checked
-    against ``scenario``'s noise layout; an unreadable, malformed or mismatched file is a `UsageError`
-    naming ``flag``."""
+    against ``method`` (the proposal was fitted on that method's pilot) and ``scenario``'s noise
+    layout; an unreadable, malformed or mismatched file is a `UsageError` naming ``flag``."""
     try:
         aim = _aim_from_text(Path(path).read_text(encoding="utf-8"), new=False)
+        fitted_for = aim.record["method"]
     except OSError as exc:
         raise UsageError(f"{flag} {str(path)!r}: cannot read it ({exc.strerror or exc})") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"{flag} {str(path)!r}: not a saved importance-sampling proposal ({exc})") from None
+    if fitted_for != method:
+        raise UsageError(f"{flag} {str(path)!r}: a proposal for {fitted_for}, not {method}")
     d = noise_dim(noise_layout(scenario))
     if aim.proposal.shifts.ndim != 2 or aim.proposal.shifts.shape[1] != d:
         raise UsageError(f"{flag} {str(path)!r}: its shifts are for {aim.proposal.shifts.shape[-1]} noise inputs, "
