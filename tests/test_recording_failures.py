@@ -132,3 +132,34 @@ def test_record_to_an_unwritable_out_is_one_line_and_exit_2(tmp_path, capsys):
     assert captured.err.count("\n") == 1 and "--out" in captured.err and "is not a folder" in captured.err
     assert "steps" not in captured.out, "the episode should not have run"
     assert blocker.read_text() == "x" and leftovers(tmp_path) == ["a-file"]
+
+
+def test_an_rrd_interrupted_while_written_leaves_nothing_and_the_sdk_says_nothing(tmp_path):
+    """Ctrl-C while an episode's ``.rrd`` is built in memory (as in a campaign stopped mid-recording):
+    no ``.part`` is left, and the SDK does not log "Dropping data in BinaryStreamStorage" (a WARN
+    line with colour codes) when the abandoned in-memory stream is freed."""
+    out = tmp_path / "run"
+    code = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from synthetic import SEED, make_episode, make_scenario
+        from montecarlo.recording import rerun_recorder
+        from montecarlo.recording.recorders import record_episode
+        real = rerun_recorder.RerunRecorder._send_margins
+
+        def interrupted(self, steps):   # half the episode is in the stream when Ctrl-C arrives
+            real(self, steps)
+            raise KeyboardInterrupt
+        rerun_recorder.RerunRecorder._send_margins = interrupted
+        sc = make_scenario()
+        try:
+            record_episode({str(out)!r}, sc, make_episode(sc), formats=("rrd",), seed_info=SEED)
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+        import gc
+        gc.collect()
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout == "interrupted\n", proc.stderr
+    assert proc.stderr == "", proc.stderr
+    assert leftovers(tmp_path) == []

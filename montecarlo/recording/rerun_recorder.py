@@ -328,6 +328,10 @@ class RerunRecorder(RecorderBase):
             tmp.unlink(missing_ok=True)
 
     def _release(self):
+        """Disconnect the stream and drop the recording.  The in-memory sink's bytes are read first:
+        rerun-sdk 0.41 logs "WARN re_sdk::binary_stream_sink: Dropping data in BinaryStreamStorage"
+        (with colour codes, on stderr) when a `BinaryStream` holding unread data is freed, as an
+        episode interrupted while it was written (Ctrl-C in a campaign) would leave it."""
         if getattr(self, "_rec", None) is not None:
             try:
                 self._rec.disconnect()
@@ -335,4 +339,9 @@ class RerunRecorder(RecorderBase):
                 pass
             self._rec = None
             cleanup_orphaned_streams()
+        if getattr(self, "_memory", None) is not None:
+            try:
+                self._memory.read(flush=False)   # discarded: the recording is abandoned
+            except Exception:
+                pass
         self._memory = None
