@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from cilqg.problem import solve
 from montecarlo import cli, warmup
 from montecarlo.recording import catalog
+from montecarlo.runs import worker
 from montecarlo.runs.campaign import run_campaign
 from montecarlo.reporting.timing import PHASES, profile
 from montecarlo.results.store import Store
@@ -134,6 +135,66 @@ def test_killed_worker_leaves_no_file_the_store_points_to(small_scenario, tmp_pa
     finals = {str(p.relative_to(out)) for p in (out / "episodes").glob("*") if not p.name.endswith(".part")}
     assert pointed <= finals
 
+
+
+def _recordings(out):
+    return sorted(p.name for p in (Path(out) / "episodes").iterdir())
+
+
+def _pointed(out):
+    with Store(out, readonly=True) as store:
+        return sorted(Path(r[fmt]).name for r in store.episode_rows() for fmt in ("rrd", "mcap") if r[fmt])
+
+
+def _stop_before_committing(monkeypatch, index):
+    """Ctrl-C as the row of episode ``index`` is about to be committed (its recordings complete)."""
+    real = Store.write_episode
+
+    def write_episode(self, result, **kw):
+        if result.index == index:
+            raise KeyboardInterrupt
+        return real(self, result, **kw)
+    monkeypatch.setattr(Store, "write_episode", write_episode)
+
+
+def _stop_between_the_formats(monkeypatch, index):
+    """Ctrl-C while episode ``index`` is recorded: its .mcap written, its .rrd not."""
+    real = worker.record_episode
+
+    def record_episode(dir, scenario, result, formats=("mcap", "rrd"), seed_info=None):
+        if result.index == index and formats == ("rrd",):
+            raise KeyboardInterrupt
+        return real(dir, scenario, result, formats=formats, seed_info=seed_info)
+    monkeypatch.setattr(worker, "record_episode", record_episode)
+
+
+@pytest.mark.parametrize("stop", [_stop_before_committing, _stop_between_the_formats],
+                         ids=["before-the-commit", "between-the-formats"])
+def test_an_interrupted_campaign_leaves_no_recording_without_its_row(small_scenario, tmp_path, monkeypatch, stop):
+    """``--log all`` stopped by Ctrl-C after an episode was (partly) recorded but before its row was
+    committed: that episode's recordings are removed, the committed ones' stay."""
+    out = tmp_path / "run"
+    stop(monkeypatch, 2)
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(small_scenario, "cilqg", 5, 1, 0, out, log="all", progress=False)
+    assert _pointed(out) == ["cilqg-0.mcap", "cilqg-0.rrd", "cilqg-1.mcap", "cilqg-1.rrd"]
+    assert _recordings(out) == _pointed(out)
+
+
+def test_a_resume_removes_the_recordings_a_killed_run_left(small_scenario, tmp_path):
+    """A run killed between recording an episode and committing it (SIGKILL: nothing of it can
+    clean up) leaves recordings the store does not hold; the resume removes them before it starts."""
+    out = tmp_path / "run"
+    run_campaign(small_scenario, "cilqg", 2, 1, 0, out, log="all", progress=False)
+    episodes = out / "episodes"
+    (episodes / "cilqg-7.mcap").write_bytes((episodes / "cilqg-0.mcap").read_bytes())
+    (episodes / "cilqg-7.rrd.part").write_bytes(b"half")
+    (episodes / "cilqg-8.rrd.part.compact").write_bytes(b"half")
+    (episodes / "notes.txt").write_text("a user's own file")
+    res = run_campaign(small_scenario, out=out, resume=True, episodes=3, jobs=1, progress=False)
+    assert res["episodes_run"] == 1
+    assert _recordings(out) == sorted(_pointed(out) + ["notes.txt"])
+    assert _pointed(out) == [f"cilqg-{i}.{fmt}" for i in range(3) for fmt in ("mcap", "rrd")]
 
 def test_profile_phases_are_disjoint_parts_of_the_total():
     # Structure, not timing (the machine's load varies 3x): in every profiled solve each phase is a

@@ -7,7 +7,12 @@ An episode is reproducible from (scenario, method, index, seed) alone: its noise
 spawned from ``SeedSequence(seed)`` by the index (`montecarlo.loop.simulator.episode_streams`).
 So an episode found in a ``--log none`` campaign gets its recording by `rerecord` with the
 campaign's seed, and the re-recorded episode equals the campaign's rows for it.
+
+A campaign's recording is written before its episode's row is committed, so a campaign that stops
+in between (Ctrl-C, a crash, SIGKILL) leaves a recording of an episode its store does not hold (a
+complete pair, one format, or a ``.part``); `remove_unstored_recordings` removes every one.
 """
+import re
 from pathlib import Path
 
 from ..errors import UsageError
@@ -16,7 +21,10 @@ from ..results.store import STORE_FILENAME, Store, has_store
 from ..files import writable_folder
 from .recorders import episode_basename, episode_dir, record_episode
 
-__all__ = ["episode_paths", "recorded_episodes", "rerecord"]
+__all__ = ["episode_paths", "recorded_episodes", "unstored_recordings", "remove_unstored_recordings", "rerecord"]
+
+# a recording's file in DIR/episodes: complete (<method>-<index>.<fmt>) or in progress (.part, .part.compact)
+_RECORDING_FILE = re.compile(r".+-\d+\.(mcap|rrd)(\.part(\.compact)?)?")
 
 
 def episode_paths(run_dir, method, index):
@@ -48,6 +56,27 @@ def recorded_episodes(run_dir, method=None):
                 rows.append((m, int(idx), False, str(rrd.resolve()), str(mcap.resolve()) if mcap.exists() else None))
     rows.sort(key=lambda r: (not r[2], r[0], r[1]))
     return rows
+
+
+def unstored_recordings(run_dir):
+    """The recording files in ``run_dir/episodes`` (complete or ``.part``) that no episode row of the
+    run's store points to, sorted; none without a store (a ``cilqg record`` folder)."""
+    run_dir = Path(run_dir)
+    folder = episode_dir(run_dir)
+    if not has_store(run_dir) or not folder.is_dir():
+        return []
+    with Store(run_dir, readonly=True) as store:
+        stored = {(run_dir / r[fmt]).resolve() for r in store.episode_rows() for fmt in ("rrd", "mcap") if r.get(fmt)}
+    return sorted(p for p in folder.iterdir()
+                  if p.is_file() and _RECORDING_FILE.fullmatch(p.name) and p.resolve() not in stored)
+
+
+def remove_unstored_recordings(run_dir):
+    """Remove `unstored_recordings` of ``run_dir`` (a campaign's folder); returns how many."""
+    found = unstored_recordings(run_dir)
+    for path in found:
+        path.unlink(missing_ok=True)
+    return len(found)
 
 
 def rerecord(scenario, method, index, seed, out, streams=None, seed_info=None):

@@ -40,9 +40,12 @@ collision); ``sample:K`` (the same K indices for every method, ``default_rng(see
 episodes, K, replace=False)``); ``all``.  Recordings (`montecarlo.recording.recorders.record_episode`,
 ``DIR/episodes/<method>-<index>.{mcap,rrd}``) are written by the worker when it shares the
 parent's file system (loky, local Dask cluster), else by the parent; the episode row points to
-them only once they exist.  Episodes always run with ``keep_plans=True`` (the one-step-ahead
-prediction the store keeps comes from the plan); the plan arrays are cut down to the first two
-rows in the worker unless the episode is recorded by the parent.
+them only once they exist.  A campaign that stops (Ctrl-C, a crash) removes, once its workers are
+gone, the recordings of the episodes it did not commit, and a resume those a killed run left
+(`montecarlo.recording.catalog.remove_unstored_recordings`): every recording has its row.
+Episodes always run with ``keep_plans=True`` (the one-step-ahead prediction the store keeps comes
+from the plan); the plan arrays are cut down to the first two rows in the worker unless the
+episode is recorded by the parent.
 """
 import contextlib
 import datetime as _dt
@@ -61,6 +64,7 @@ from scenarios.loader import builtin_names, load
 
 from ..errors import CampaignAborted, UsageError
 from ..names import method_names, state_constraint_names
+from ..recording.catalog import remove_unstored_recordings
 from ..records import EPISODE_OK
 from ..results.stats import method_summary
 from ..results.store import Store, has_store, store_path
@@ -257,17 +261,20 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
     plan["aims"] = prepare_aims(plan["estimator"], plan["scenario"], every, plan["seed"], plan["run_dir"],
                                 plan["stored"], announce)   # an is campaign's proposals (its pilots run here)
     dask = DaskBackend(scheduler, plan["jobs"]) if backend == "dask" else None  # connect before writing anything
+    if plan["stored"] is not None:
+        remove_unstored_recordings(plan["run_dir"])   # left by a run that was killed before its commits
     try:
-        store = Store(plan["run_dir"]) if plan["stored"] is not None else create_store(plan["run_dir"])
-        try:
-            result = _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, announce, on_episode,
-                              sys.argv if argv is None else argv, t0)
-        finally:
-            store.close()
-    finally:
-        if dask is not None:
-            dask.close()
-    return result
+        with contextlib.ExitStack() as closing:   # the store, then the Dask client (and its local cluster)
+            if dask is not None:
+                closing.callback(dask.close)
+            store = closing.enter_context(Store(plan["run_dir"]) if plan["stored"] is not None
+                                          else create_store(plan["run_dir"]))
+            return _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, announce, on_episode,
+                            sys.argv if argv is None else argv, t0)
+    except BaseException:   # stopped, its workers gone: what they recorded of episodes it did not commit goes
+        with contextlib.suppress(Exception):   # never in place of the reason it stopped
+            remove_unstored_recordings(plan["run_dir"])
+        raise
 
 
 def _write_meta(store, plan, scenario, argv, workers, backend):
