@@ -199,3 +199,44 @@ def test_every_static_obstacle_is_inside_the_plan_plot(solved_builtins):
             assert len(panels) == (1 if len(s.problem.polygons) else 0), sc_name
         finally:
             plt.close(fig)
+
+
+def test_every_moving_margin_circle_is_inside_the_plan_plot(solved_builtins):
+    """dynamic's obstacle margins (4.7 m circles, dotted) were clipped at the top of the axes."""
+    from matplotlib.patches import Circle
+    plt = style.pyplot()
+    s = solved_builtins["dynamic"]
+    fig = plan_figure(s.scenario, s.problem, {"cilqg-cl": solve(s.problem, "cilqg-cl")})
+    try:
+        ax = fig.axes[0]
+        circles = [p for p in ax.patches if isinstance(p, Circle)]
+        assert len(circles) == 6   # steps 0, 10, ..., 50
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        for c in circles:
+            (cx, cy), r = c.center, c.radius
+            assert x0 <= cx - r and cx + r <= x1 and y0 <= cy - r and cy + r <= y1, (c.center, r, (x0, x1, y0, y1))
+    finally:
+        plt.close(fig)
+
+
+def test_two_moving_obstacles_step_labels_do_not_overlap():
+    """A second obstacle on the first one's path, slower, reaches at step 50 where the first is at
+    step 40: their step labels sit on opposite sides of the marks, apart."""
+    from scenarios.loader import BUILTIN_DIR, loads
+    second = ("\n[[moving_obstacles]]\npath = [[0.0, 0.0], [20.0, -1.0], [300.0, -1.0]]\nspeed = 3.2\nstart = 0.0\n"
+              "cov0_std = [0.2, 0.2]\ncov_rate_std = [0.3, 0.3]\nmargin = 4.7\nlength = 4.5\nwidth = 1.8\n")
+    sc = loads((BUILTIN_DIR / "dynamic.toml").read_text() + second, "<two-moving>")
+    problem = sc.problem()
+    np.testing.assert_allclose(problem.mov_mean[1][50], problem.mov_mean[0][40], atol=1e-9)
+    plt = style.pyplot()
+    fig = plan_figure(sc, problem, {"cilqg": solve(problem, "cilqg")})
+    try:
+        fig.canvas.draw()
+        ax = fig.axes[0]
+        boxes = [(t.get_text(), t.get_window_extent()) for t in ax.texts]
+        assert sorted(text for text, _ in boxes) == sorted([str(k) for k in range(0, 51, 10)] * 2)
+        for i, (a, box_a) in enumerate(boxes):
+            for b, box_b in boxes[i + 1:]:
+                assert not box_a.overlaps(box_b), (a, b)
+    finally:
+        plt.close(fig)

@@ -117,7 +117,9 @@ def draw_plan(ax, method, states, cov, steps, r2, legend=None, label=None, fill=
 
 def draw_moving(ax, problem, steps, r2, legend=None, margin_steps=(), cmap_name="Reds", marks=()):
     """Moving obstacles: predicted means, p-ellipses of their own covariance (light -> dark with ``k``),
-    margin circles at ``margin_steps`` and step labels at ``marks``; returns the drawn points."""
+    margin circles at ``margin_steps`` and step labels at ``marks`` (above the marks of obstacles 0,
+    2, ..., below those of 1, 3, ...: two obstacles' labels of nearby marks do not overlap); returns
+    the drawn points (the circles' extremes among them)."""
     from matplotlib import colormaps
     from matplotlib.collections import PolyCollection
     from matplotlib.colors import to_rgba
@@ -135,10 +137,12 @@ def draw_moving(ax, problem, steps, r2, legend=None, margin_steps=(), cmap_name=
                                          linewidths=0.8, zorder=2.7))
         for k in margin_steps:
             ax.add_patch(Circle(mean[k], eta, fill=False, ec=MOVING_COLOR, ls=(0, (2, 2)), lw=0.8, zorder=2.7))
+            pts.append(mean[k] + eta * np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]))
+        above = j % 2 == 0
         for k in marks:
             ax.plot(*mean[k], "s", color=cmap(0.35 + 0.6 * k / max(N, 1)), mec="k", mew=0.5, ms=4.5, zorder=7)
-            ax.annotate(f"{k}", mean[k], xytext=(0, 6), textcoords="offset points", ha="center", va="bottom",
-                        fontsize=7.5, color=MOVING_COLOR, zorder=7)
+            ax.annotate(f"{k}", mean[k], xytext=(0, 6 if above else -6), textcoords="offset points", ha="center",
+                        va="bottom" if above else "top", fontsize=7.5, color=MOVING_COLOR, zorder=7)
         pts.extend(polys)
         pts.append(mean)
     if legend is not None and problem.mov_mean.shape[0]:
