@@ -163,3 +163,39 @@ def test_an_rrd_interrupted_while_written_leaves_nothing_and_the_sdk_says_nothin
     assert proc.returncode == 0 and proc.stdout == "interrupted\n", proc.stderr
     assert proc.stderr == "", proc.stderr
     assert leftovers(tmp_path) == []
+
+
+def test_ctrl_c_while_the_sdk_frees_a_stream_is_not_lost(tmp_path):
+    """Ctrl-C arriving while the Rerun SDK's finalizer (``RecordingStream.__del__``, run when a
+    recorder lets its stream go) runs Python code: raised there, it was "ignored" (a traceback on
+    stderr) and lost, and an interrupted campaign went on to its end.  It is now raised once the
+    recording returns."""
+    out = tmp_path / "run"
+    code = textwrap.dedent(f"""
+        import signal, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        import rerun
+        from cilqg.interrupts import handling
+        from synthetic import SEED, make_episode, make_scenario
+        from montecarlo.recording.recorders import record_episode
+        real_del = rerun.RecordingStream.__del__
+        sent = []
+
+        def finalizer(self):        # Ctrl-C arrives while the SDK frees the episode's stream
+            if not sent:
+                sent.append(1)
+                signal.raise_signal(signal.SIGINT)
+            real_del(self)
+        rerun.RecordingStream.__del__ = finalizer
+        sc = make_scenario()
+        signal.signal(signal.SIGINT, signal.default_int_handler)   # even when started with SIGINT ignored
+        with handling(signal.SIGINT):   # as the command line runs
+            try:
+                record_episode({str(out)!r}, sc, make_episode(sc), formats=("rrd",), seed_info=SEED)
+                print("recorded, the interrupt lost")
+            except KeyboardInterrupt:
+                print("interrupted")
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout == "interrupted\n", (proc.stdout, proc.stderr)
+    assert proc.stderr == "", proc.stderr

@@ -8,11 +8,18 @@ renamed when complete; any failure removes the ``.part``.  The content is the sa
 ``step`` per record (the streaming interface of `McapRecorder` and `RerunRecorder`, see
 `montecarlo.recording.base`).
 
+A signal that arrives while an episode is recorded is handled when `record_episode` returns
+(`cilqg.interrupts.critical`): the Rerun SDK runs Python code in its finalizer
+(``RecordingStream.__del__``, when a recorder lets its stream go), and a Ctrl-C raised there was
+ignored (a traceback on stderr) and lost, and an interrupted campaign went on to its end.
+
 The modules: `scene` (geometry and colours), `protobuf_wire` (the Foxglove scene encoding),
 `base` (the recorder protocol), `mcap_recorder`, `rerun_recorder`, `rerun_blueprint`; this one
 imports them and none of them imports it.  `focus` (one moment of a recording) serves the viewer.
 """
 from pathlib import Path
+
+from cilqg.interrupts import critical
 
 from .base import recording_id
 from .mcap_recorder import McapRecorder
@@ -35,13 +42,14 @@ def episode_dir(dir):
     return Path(dir) / "episodes"
 
 
+@critical
 def record_episode(dir, scenario, result, formats=("mcap", "rrd"), seed_info=None):
     """Write ``DIR/episodes/<method>-<index>.<fmt>`` for a finished `EpisodeResult`; returns ``{fmt: path}``.
 
     The whole episode is written at once (`write_episode`: column-wise for Rerun, no per-step
     flush), each file to ``<path>.part`` first and renamed when complete.  A failure (e.g. a full
     disk: `OSError` ENOSPC naming the file) raises after removing that format's ``.part``; the
-    formats written before it stay.
+    formats written before it stay.  A Ctrl-C meanwhile is raised when it returns.
     """
     out = {}
     base = episode_dir(dir) / episode_basename(result.method, result.index)
