@@ -59,16 +59,79 @@ def test_focused_copy_holds_the_recording_and_a_focused_blueprint(written, tmp_p
     reader = RrdReader(dst)
     assert [(r.application_id, r.recording_id) for r in reader.recordings()] == \
         [(r.application_id, r.recording_id) for r in RrdReader(src).recordings()]
-    values = {}
-    for chunk in reader.stream(store=reader.blueprints()[0]):
-        rb = chunk.to_record_batch()
-        for name in rb.schema.names:
-            if name.startswith(("TimePanelBlueprint:", "VisualBounds2D:")):
-                values[name] = rb.column(name).to_pylist()[-1][0]
+    values = blueprint_values(dst)
     assert values["TimePanelBlueprint:time_selection"] == {"min": STEP, "max": STEP}
     assert values["TimePanelBlueprint:timeline"] == "step"
     (x0, x1), (y0, y1) = focus_bounds(src, STEP, "obstacle0")
     assert values["VisualBounds2D:range"] == {"x_range": [x0, x1], "y_range": [-y1, -y0]}   # world is y-mirrored
+    # the margins plot: its y range shows the largest margin (0.4, moving0 at step 9) under some headroom
+    low, high = values["ScalarAxis:range"]
+    assert low < 0.0 < 0.4 < high and (high - 0.4) >= 0.1 * (high - low)
+    assert values["ContainerBlueprint:row_shares"] == [1.0, 1.0, 2.0, 1.0]   # twice as tall: its legend fits
+
+
+def blueprint_values(rrd):
+    """``{column: last value}`` of the default blueprint of a recording."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd)
+    values = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        for name in rb.schema.names:
+            if name.startswith(("TimePanelBlueprint:", "VisualBounds2D:", "ScalarAxis:")):
+                values[name] = rb.column(name).to_pylist()[-1][0]
+            elif name == "ContainerBlueprint:row_shares":
+                values[name] = rb.column(name).to_pylist()[-1]
+    return values
+
+
+def test_the_episode_blueprint_gives_the_margins_plot_room_for_its_legend(written):
+    """Six margins in a plot a quarter of the column tall: the legend was cut off (obstacle1 missing)."""
+    values = blueprint_values(written[1]["rrd"])
+    assert values["ContainerBlueprint:row_shares"] == [1.0, 1.0, 2.0, 1.0]
+    assert "ScalarAxis:range" not in values   # the whole episode: the viewer fits the margins itself
+
+
+def test_first_violation_is_the_earliest_state_margin_above_zero(scenario, tmp_path):
+    from montecarlo.recording.focus import first_violation, margin_series
+    from montecarlo.recording.recorders import record_episode
+    from synthetic import SEED, make_episode
+
+    ep = make_episode(scenario)   # moving0's margin is -5 + 0.6 k: above 0 at step 9 only
+    ep.steps[2].control_margins = np.array([0.5, -2.0, -0.2, -0.3])   # a control bound: not a violation
+    ep.steps[6].state_margins = np.array([-2.4, 0.033, -1.4])          # obstacle1, by 3.3 cm
+    rrd = record_episode(tmp_path, scenario, ep, formats=("rrd",), seed_info=SEED)["rrd"]
+    series = margin_series(rrd)
+    assert sorted(series) == ["accel_max", "accel_min", "curvature_max", "curvature_min", "moving0", "obstacle0",
+                              "obstacle1"]
+    steps, values = series["moving0"]
+    assert steps.tolist() == list(range(10)) and values == pytest.approx([-5.0 + 0.6 * k for k in range(10)])
+    v = first_violation(rrd)
+    assert (v.step, v.constraint) == (6, "obstacle1") and v.margin == pytest.approx(0.033)
+    ep.steps[6].state_margins = np.array([-2.4, -2.0, -1.4])
+    later = record_episode(tmp_path / "b", scenario, ep, formats=("rrd",), seed_info=SEED)["rrd"]
+    assert first_violation(later)[:2] == (9, "moving0")
+    ep.steps[9].state_margins = np.array([-2.1, -2.0, -0.1])
+    none = record_episode(tmp_path / "c", scenario, ep, formats=("rrd",), seed_info=SEED)["rrd"]
+    assert first_violation(none) is None
+
+
+@pytest.mark.parametrize("values", [[-21.8, -5.0, 0.033, -3.0], [-0.2, 0.5, -1.0], [-5.0, -1.2, -3.0], [-0.05, 0.01],
+                                    [0.0, 0.0], [2.0]])
+def test_margin_range_shows_the_largest_margin_and_zero(values):
+    """The margins plot of a picture: 0 and the largest margin inside, with headroom above it; a
+    violation of a centimetre a visible part of the height (not 0.05 % of a 21 m span)."""
+    from montecarlo.recording.focus import margin_range
+
+    series = {"a": (np.arange(len(values)), np.array(values)), "b": (np.arange(2), np.array([-9.0, np.nan]))}
+    low, high = margin_range(series)
+    top = max(max(values), 0.0)
+    assert low < min(0.0, max(values)) and top < high
+    assert high - top >= 0.1 * (high - low)
+    if max(values) > 0:
+        assert max(values) >= 0.05 * (high - low)
+    assert margin_range({}) is None
 
 
 def notice_pixels(img):
@@ -113,3 +176,25 @@ def test_screenshots_carry_no_viewer_notice(written, tmp_path):
         pytest.skip("needs a Vulkan driver (headless screenshots)")
     img = png_pixels(screenshot(written[1]["rrd"], tmp_path / "a.png", timeout=60))
     assert notice_pixels(img) == 0
+
+
+@pytest.mark.viewer
+def test_replay_screenshot_shows_the_first_violation(scenario, tmp_path, capsys):
+    """``replay --screenshot`` pictured the whole episode with the time cursor on its last step; it
+    now holds the cursor on the first violated step and frames the scene on it."""
+    from montecarlo import cli
+    from montecarlo.recording.recorders import record_episode
+    from synthetic import SEED, make_episode
+
+    if not vulkan_icd_files():
+        pytest.skip("needs a Vulkan driver (headless screenshots)")
+    ep = make_episode(scenario)                                   # a collision at its last step, 9
+    ep.steps[6].state_margins = np.array([-2.4, 0.033, -1.4])     # obstacle1 violated by 3.3 cm at step 6
+    record_episode(tmp_path / "rec", scenario, ep, seed_info=SEED)
+    png = tmp_path / "shot.png"
+    assert cli.main(["replay", str(tmp_path / "rec"), "--screenshot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert out == f"cilqg episode 3 at step 6 (obstacle1 violated by 0.033 m): {png}\n"
+    img = png_pixels(png)
+    assert count_near(img, scene_mod.COLLISION_RGB) == 0, "time cursor on the last step"
+    assert count_near(img, scene_mod.EGO_TRUE_RGB) > 200, "ego not drawn"

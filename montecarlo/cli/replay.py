@@ -7,6 +7,7 @@ from scenarios.loader import load
 from ..errors import UsageError
 from ..names import method_names
 from ..recording.catalog import recorded_episodes, rerecord
+from ..recording.focus import first_violation
 from ..recording.viewer import ScreenshotUnavailable, open_viewer, screenshot
 from ..runs.importance import read_proposal
 from ..runs.rare import weighted_streams
@@ -65,7 +66,8 @@ def add_replay_arguments(p):
     p.add_argument("--method", default=None, help="method (default: any)")
     p.add_argument("--print", action="store_true", help="only print the paths of the .rrd and .mcap files")
     p.add_argument("--screenshot", metavar="FILE.png", default=None,
-                   help="render the recording headless in the real Rerun viewer and write the picture")
+                   help="render the recording headless in the real Rerun viewer and write the picture (of its "
+                        "first violation, if it has one: the time cursor on that step, the scene framed on it)")
 
 
 def run_replay(args):
@@ -89,17 +91,29 @@ def run_replay(args):
     if rrd is None:
         raise UsageError(f"{method} episode {index}: no .rrd recording (mcap: {mcap})")
     if args.screenshot:
-        try:
-            screenshot(rrd, args.screenshot)
-        except ScreenshotUnavailable as err:
-            raise UsageError(f"no screenshot: {err}") from None
-        except OSError as err:
-            raise UsageError(f"--screenshot {args.screenshot}: cannot write ({err.strerror or err})") from None
-        print(f"{method} episode {index}: {Path(args.screenshot).resolve()}")
-        return 0
+        return _replay_screenshot(method, index, rrd, args.screenshot)
     launched = open_viewer(rrd)
     if not launched:
         raise UsageError(f"cannot start the Rerun viewer ({launched.reason}); the recording is {rrd}"
                          f"{f' (and {mcap})' if mcap else ''}")
     print(f"{method} episode {index}{' (violating)' if violating else ''}: viewer started on {rrd}")
+    return 0
+
+
+def _replay_screenshot(method, index, rrd, png):
+    """``replay --screenshot``: the recording's first violation (`first_violation`: the time cursor
+    held at its step, the scene framed on the vehicle and that constraint), or the whole episode."""
+    try:
+        moment = first_violation(rrd)
+    except (OSError, RuntimeError, ValueError) as err:
+        raise UsageError(f"no screenshot: cannot read {rrd} ({err})") from None
+    try:
+        screenshot(rrd, png, step=None if moment is None else moment.step,
+                   constraint=None if moment is None else moment.constraint)
+    except ScreenshotUnavailable as err:
+        raise UsageError(f"no screenshot: {err}") from None
+    except OSError as err:
+        raise UsageError(f"--screenshot {png}: cannot write ({err.strerror or err})") from None
+    at = "" if moment is None else f" at step {moment.step} ({moment.constraint} violated by {moment.margin:.3f} m)"
+    print(f"{method} episode {index}{at}: {Path(png).resolve()}")
     return 0

@@ -1,23 +1,36 @@
 """One moment of a Rerun recording: the time cursor at a step, the scene framed on the vehicle and
-the constraint it violated (for the picture of a worst episode).
+the constraint it violated (for the picture of a worst episode, or of an episode's first violation).
 
 Everything is read from the ``.rrd`` itself (no scenario needed): the true ego footprint at the
 step (``world/ego/true``), the safety margins of the static obstacles (``world/obstacles/margins``,
-one strip per obstacle in the scenario's order, so ``obstacle<i>`` is strip ``i``) and the moving
-obstacles' footprints and predicted paths at the step (``world/moving/<j>``, ``.../prediction``).
+one strip per obstacle in the scenario's order, so ``obstacle<i>`` is strip ``i``), the moving
+obstacles' footprints and predicted paths at the step (``world/moving/<j>``, ``.../prediction``)
+and the margins of every step (``metrics/margin/<name>``: `margin_series`, `first_violation`).
 `focused_copy` writes the recording again with a default blueprint that holds the cursor at the
-step and shows those bounds (`montecarlo.recording.rerun_blueprint`).
+step, shows those bounds and fixes the margins plot's y range to show the largest margin above
+its zero line (`margin_range`; `montecarlo.recording.rerun_blueprint`).
 """
 import re
+from typing import NamedTuple
 
 import numpy as np
+
+from cilqg.problem import CONTROL_CONSTRAINT_NAMES
 
 from .rerun_blueprint import copy_recording
 from .scene import padded_bounds
 
-__all__ = ["focus_bounds", "focused_copy"]
+__all__ = ["focus_bounds", "focused_copy", "margin_series", "first_violation", "margin_range", "Violation",
+           "MARGIN_DEPTH", "MARGIN_HEADROOM"]
 
 _STRIPS = "LineStrips2D:strips"
+_SCALARS = "Scalars:scalars"
+_MARGIN = "/metrics/margin/"
+#: The margins plot of a picture reaches at least this far below its top (the largest margin, or 0),
+#: and four times the largest margin's size when that is more, so a few centimetres stand out.
+MARGIN_DEPTH = 0.1
+#: Space above the top, as a share of the plot's depth.
+MARGIN_HEADROOM = 0.15
 
 
 def _strips_at(rrd_path, entities, step):
@@ -70,11 +83,75 @@ def focus_bounds(rrd_path, step, constraint=None):
     return padded_bounds(pts, max(length, 1.0), 0.1)
 
 
+def margin_series(rrd_path):
+    """``{name: (steps (n,), values (n,))}``: every margin of the recording (``metrics/margin/<name>``,
+    the state constraints' and the control bounds'), in step order."""
+    from rerun.chunk import RrdReader
+
+    rows = {}
+    for chunk in RrdReader(rrd_path).stream():
+        ent = chunk.entity_path
+        if not ent.startswith(_MARGIN) or chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        if _SCALARS not in rb.schema.names:
+            continue
+        got = rows.setdefault(ent[len(_MARGIN):], [])
+        for k, v in zip(rb.column("step").to_pylist(), rb.column(_SCALARS).to_pylist()):
+            if k is not None and v:
+                got.append((int(k), float(v[0])))
+    out = {}
+    for name, pairs in rows.items():
+        pairs.sort()
+        out[name] = (np.array([k for k, _ in pairs], dtype=np.int64), np.array([v for _, v in pairs], dtype=float))
+    return out
+
+
+class Violation(NamedTuple):
+    """A violated state constraint at a step of a recording."""
+
+    step: int
+    constraint: str
+    margin: float
+
+
+def first_violation(rrd_path, series=None):
+    """The recording's first `Violation`: the earliest step at which a state constraint's margin (an
+    obstacle's, not a control bound's) is above 0, and the largest such margin there; None if none is.
+    ``series``: `margin_series` of the recording, when already read."""
+    series = margin_series(rrd_path) if series is None else series
+    best = None
+    for name, (steps, values) in series.items():
+        if name in CONTROL_CONSTRAINT_NAMES:
+            continue
+        hit = np.nonzero(values > 0.0)[0]
+        if len(hit):
+            cand = (int(steps[hit[0]]), -float(values[hit[0]]), name)
+            best = cand if best is None or cand < best else best
+    return None if best is None else Violation(best[0], best[2], -best[1])
+
+
+def margin_range(series):
+    """``(low, high)`` of a picture's margins plot for ``series`` (`margin_series`): from its top, the
+    largest margin or 0 if that is higher, down `MARGIN_DEPTH` (or four times the largest margin's
+    size, if more; never below the lowest margin), and up `MARGIN_HEADROOM` of that depth; None
+    without a finite margin."""
+    values = np.concatenate([v for _, v in series.values()]) if series else np.zeros(0)
+    values = values[np.isfinite(values)]
+    if not values.size:
+        return None
+    top = max(float(values.max()), 0.0)
+    low = max(float(values.min()), top - max(MARGIN_DEPTH, 4.0 * abs(float(values.max()))))
+    if top - low < 1e-9:
+        low = top - MARGIN_DEPTH
+    return low, top + MARGIN_HEADROOM * (top - low)
+
+
 def focused_copy(rrd_path, dst, step, constraint=None, bounds=None):
-    """Write ``rrd_path`` to ``dst`` with a default blueprint that holds the time cursor at ``step``
-    and frames ``bounds`` ``(x_range, y_range)`` (default: `focus_bounds` of ``constraint``);
-    returns ``dst``."""
+    """Write ``rrd_path`` to ``dst`` with a default blueprint that holds the time cursor at ``step``,
+    frames ``bounds`` ``(x_range, y_range)`` (default: `focus_bounds` of ``constraint``) and shows the
+    margins over `margin_range`; returns ``dst``."""
     if bounds is None:
         bounds = focus_bounds(rrd_path, step, constraint)
-    copy_recording(rrd_path, dst, bounds, step=int(step))
+    copy_recording(rrd_path, dst, bounds, step=int(step), margins=margin_range(margin_series(rrd_path)))
     return dst

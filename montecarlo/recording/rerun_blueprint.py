@@ -1,10 +1,13 @@
 """The Rerun blueprint of an episode recording, and the sinks that carry it as their default.
 
-`rerun_blueprint`: the scene on the left (y up, fixed visual bounds), the metrics on the right, the
-time panel collapsed.  Without ``step`` the time cursor follows the latest step; with ``step`` it
-stays at that step: the time panel plays in a loop over the one-step selection ``[step, step]``
+`rerun_blueprint`: the scene on the left (y up, fixed visual bounds), the metrics on the right (the
+margins plot twice as tall as the others, `ROW_SHARES`, so that its legend of every margin fits),
+the time panel collapsed.  Without ``step`` the time cursor follows the latest step; with ``step``
+it stays at that step: the time panel plays in a loop over the one-step selection ``[step, step]``
 at a frame rate high enough to reach it on the first frame (the 0.41 blueprint has no time-cursor
-field, and a paused panel starts at the first step).
+field, and a paused panel starts at the first step).  ``margins`` fixes the margins plot's y range
+(a picture of a violation: the viewer's own fit ends the axis at the data's top, where a
+violation of a few centimetres is not seen).
 
 The blueprint is written as the *default* blueprint of the sink (first in the file), never sent a
 second time: with rerun 0.41 a second, activated blueprint left the headless viewer drawing no
@@ -22,6 +25,8 @@ __all__ = ["rerun_blueprint", "save_with_blueprint", "stream_with_blueprint", "c
 FOCUS_FPS = 1e6
 #: The scene and the plots side by side, in these shares of the width (the scene on the left).
 COLUMN_SHARES = (3, 2)
+#: The heights of the plots: speed, curvature, margins (a legend of six or more entries), solve time.
+ROW_SHARES = (1, 1, 2, 1)
 
 
 def _visual_bounds(x_range, y_range):
@@ -43,9 +48,10 @@ def _time_panel(step):
                          time_selection=AbsoluteTimeRange(int(step), int(step)), fps=FOCUS_FPS)
 
 
-def rerun_blueprint(x_range, y_range, step=None):
+def rerun_blueprint(x_range, y_range, step=None, margins=None):
     """Scene on the left (y up, bounds ``x_range``, ``y_range``), metrics on the right, the time
-    cursor at the latest step (``step=None``) or held at ``step``."""
+    cursor at the latest step (``step=None``) or held at ``step``; the margins plot's y range
+    ``margins`` ``(low, high)`` (None: fitted by the viewer)."""
     import rerun.blueprint as rrb
 
     scene = rrb.Spatial2DView(name="scene", origin="/", contents=["world/**"],
@@ -54,9 +60,10 @@ def rerun_blueprint(x_range, y_range, step=None):
         rrb.TimeSeriesView(name="speed [m/s]", origin="metrics", contents=["metrics/speed"]),
         rrb.TimeSeriesView(name="curvature [1/m]", origin="metrics",
                            contents=["metrics/curvature", "metrics/curvature_max", "metrics/curvature_min"]),
-        rrb.TimeSeriesView(name="margins (> 0: violated)", origin="metrics", contents=["metrics/margin/**"]),
+        rrb.TimeSeriesView(name="margins (> 0: violated)", origin="metrics", contents=["metrics/margin/**"],
+                           axis_y=None if margins is None else rrb.ScalarAxis(range=[float(v) for v in margins])),
         rrb.TimeSeriesView(name="solve [ms]", origin="metrics", contents=["metrics/solve_ms"]),
-        name="metrics")
+        row_shares=list(ROW_SHARES), name="metrics")
     return rrb.Blueprint(
         rrb.Horizontal(scene, metrics, column_shares=list(COLUMN_SHARES)),
         rrb.BlueprintPanel(state="collapsed"),
@@ -102,15 +109,15 @@ def _blueprint_calls():
     return tuple(cap.calls), i
 
 
-def _log_blueprint(stream, x_range, y_range, step=None):
-    """``rerun_blueprint(x_range, y_range, step)`` logged to ``stream`` (the episode blueprint by
-    replaying the cached calls)."""
+def _log_blueprint(stream, x_range, y_range, step=None, margins=None):
+    """``rerun_blueprint(x_range, y_range, step, margins)`` logged to ``stream`` (the episode blueprint
+    by replaying the cached calls)."""
     try:
-        if step is not None:
+        if step is not None or margins is not None:
             raise LookupError("only the episode blueprint is cached")
         calls, i_bounds = _blueprint_calls()
     except Exception:   # a focused blueprint, or unexpected SDK internals: build it the ordinary way
-        rerun_blueprint(x_range, y_range, step).to_blueprint()._log_to_stream(stream)
+        rerun_blueprint(x_range, y_range, step, margins).to_blueprint()._log_to_stream(stream)
         return
     for i, (args, kwargs) in enumerate(calls):
         if i == i_bounds:
@@ -119,7 +126,7 @@ def _log_blueprint(stream, x_range, y_range, step=None):
 
 
 @contextlib.contextmanager
-def _blueprint_storage(application_id, bounds, step):
+def _blueprint_storage(application_id, bounds, step, margins=None):
     """The blueprint's in-memory storage, for a sink's ``default_blueprint``; None if the SDK
     internals differ (then the caller uses the public API).
 
@@ -137,20 +144,20 @@ def _blueprint_storage(application_id, bounds, step):
         return
     try:
         bp_stream.set_time("blueprint", sequence=0)
-        _log_blueprint(bp_stream, *bounds, step=step)
+        _log_blueprint(bp_stream, *bounds, step=step, margins=margins)
         yield bp_stream.memory_recording().storage
     finally:
         bp_stream.disconnect()
 
 
-def save_with_blueprint(rec, path, bounds, step=None):
-    """``rec.save(path, default_blueprint=rerun_blueprint(*bounds, step))``: ``rec`` streams to the
-    file ``path`` (written by the SDK's own thread)."""
+def save_with_blueprint(rec, path, bounds, step=None, margins=None):
+    """``rec.save(path, default_blueprint=rerun_blueprint(*bounds, step, margins))``: ``rec`` streams
+    to the file ``path`` (written by the SDK's own thread)."""
     import rerun_bindings as bindings
 
-    with _blueprint_storage(_application_id(rec), bounds, step) as storage:
+    with _blueprint_storage(_application_id(rec), bounds, step, margins) as storage:
         if storage is None:
-            rec.save(path, default_blueprint=rerun_blueprint(*bounds, step))
+            rec.save(path, default_blueprint=rerun_blueprint(*bounds, step, margins))
             return
         bindings.save(path=str(path), default_blueprint=storage, recording=rec.to_native(), write_footer=True)
 
@@ -177,9 +184,9 @@ def _application_id(rec):
     return get_application_id(recording=rec) or "cilqg"
 
 
-def copy_recording(src, dst, bounds, step=None):
+def copy_recording(src, dst, bounds, step=None, margins=None):
     """Write the recording of the ``.rrd`` file ``src`` to ``dst`` with ``rerun_blueprint(*bounds,
-    step)`` as its default blueprint: the same rows and properties, chunks merged.
+    step, margins)`` as its default blueprint: the same rows and properties, chunks merged.
     Raises on failure (``dst`` may then be incomplete; the caller owns it)."""
     import rerun as rr
     from rerun.chunk import OptimizationProfile, RrdReader
@@ -191,7 +198,7 @@ def copy_recording(src, dst, bounds, step=None):
     try:
         rec.set_log_time_enabled(False)
         rec.set_log_tick_enabled(False)
-        save_with_blueprint(rec, dst, bounds, step)
+        save_with_blueprint(rec, dst, bounds, step, margins)
         rec.send_chunks(store)
         rec.flush()
     finally:
