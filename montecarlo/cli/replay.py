@@ -8,11 +8,13 @@ from ..errors import UsageError
 from ..files import png_file
 from ..names import method_names
 from ..recording.catalog import recorded_episodes, rerecord
+from ..recording.focus import first_violation
 from ..recording.viewer import ScreenshotUnavailable, open_viewer, screenshot
 from ..results.store import has_store
 from ..runs.campaign import MAX_EPISODES
 from ..runs.importance import PILOT_FIRST_INDEX, read_proposal
 from ..runs.rare import weighted_streams
+from ..runs.rundir import safe_component
 from ..warmup import warm_up
 
 
@@ -22,7 +24,8 @@ def add_record_arguments(p):
     p.add_argument("--method", required=True, help="the method whose episode is re-run")
     p.add_argument("--episode", type=int, required=True, help="episode index in the campaign")
     p.add_argument("--seed", type=int, required=True, help="the campaign's --seed")
-    p.add_argument("--out", default=None, help="folder (default logs/record-<scenario>); files go to OUT/episodes/")
+    p.add_argument("--out", default=None, help="folder (default logs/record-<scenario>, the name made a safe folder "
+                                               "name), not a campaign's; files go to OUT/episodes/")
     p.add_argument("--proposal", default=None, metavar="FILE",
                    help="an --estimator is campaign's proposal-<method>.json: re-run the episode as that campaign "
                         "drew it (its importance-sampled noise)")
@@ -39,10 +42,10 @@ def run_record(args):
     sc = load(args.scenario)
     streams, info = None, None
     if args.proposal is not None:
-        aim = read_proposal(args.proposal, sc)
+        aim = read_proposal(args.proposal, sc, method)
         ws = weighted_streams(sc, aim.proposal, args.seed, args.episode)
         streams, info = ws.streams, {"proposal_sha256": aim.sha256, "component": int(ws.component)}
-    out = Path(args.out) if args.out else Path("logs") / f"record-{sc.name}"
+    out = Path(args.out) if args.out else Path("logs") / f"record-{safe_component(sc.name)}"
     warm_up(sc.problem(), method)  # the recording's solve times leave out loading the kernels
     t0 = time.perf_counter()
     try:
@@ -68,7 +71,8 @@ def add_replay_arguments(p):
     p.add_argument("--method", default=None, help="method (default: any)")
     p.add_argument("--print", action="store_true", help="only print the paths of the .rrd and .mcap files")
     p.add_argument("--screenshot", metavar="FILE.png", default=None,
-                   help="render the recording headless in the real Rerun viewer and write the picture")
+                   help="render the recording headless in the real Rerun viewer and write the picture (of its "
+                        "first violation, if it has one: the time cursor on that step, the scene framed on it)")
 
 
 def run_replay(args):
@@ -100,17 +104,29 @@ def run_replay(args):
     if rrd is None:
         raise UsageError(f"{method} episode {index}: no .rrd recording (mcap: {mcap})")
     if args.screenshot is not None:
-        try:
-            screenshot(rrd, args.screenshot)
-        except ScreenshotUnavailable as err:
-            raise UsageError(f"no screenshot: {err}") from None
-        except OSError as err:
-            raise UsageError(f"--screenshot {args.screenshot}: cannot write ({err.strerror or err})") from None
-        print(f"{method} episode {index}: {Path(args.screenshot).resolve()}")
-        return 0
+        return _replay_screenshot(method, index, rrd, args.screenshot)
     launched = open_viewer(rrd)
     if not launched:
         raise UsageError(f"cannot start the Rerun viewer ({launched.reason}); the recording is {rrd}"
                          f"{f' (and {mcap})' if mcap else ''}")
     print(f"{method} episode {index}{' (violating)' if violating else ''}: viewer started on {rrd}")
+    return 0
+
+
+def _replay_screenshot(method, index, rrd, png):
+    """``replay --screenshot``: the recording's first violation (`first_violation`: the time cursor
+    held at its step, the scene framed on the vehicle and that constraint), or the whole episode."""
+    try:
+        moment = first_violation(rrd)
+    except (OSError, RuntimeError, ValueError) as err:
+        raise UsageError(f"no screenshot: cannot read {rrd} ({err})") from None
+    try:
+        screenshot(rrd, png, step=None if moment is None else moment.step,
+                   constraint=None if moment is None else moment.constraint)
+    except ScreenshotUnavailable as err:
+        raise UsageError(f"no screenshot: {err}") from None
+    except OSError as err:
+        raise UsageError(f"--screenshot {png}: cannot write ({err.strerror or err})") from None
+    at = "" if moment is None else f" at step {moment.step} ({moment.constraint} violated by {moment.margin:.3f} m)"
+    print(f"{method} episode {index}{at}: {Path(png).resolve()}")
     return 0
