@@ -380,3 +380,20 @@ def test_cli_fixed_n_json_and_table_name_their_stopping_rule(hopeless_scenario, 
     assert s["verdict_detail"]["interval"] == "exact"
     assert cli.main(["validate", hopeless_scenario, "--resume", "--out", str(out)]) == 0
     assert "fixed n (exact CP)" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_compare_shows_the_until_settled_verdict_validate_gives(settled_run, tmp_path, capsys):
+    """compare took a fixed-n verdict over every stored episode: a Clopper-Pearson bound looked at after
+    every batch, which the until-settled test exists to avoid; it now shows the test's own."""
+    from montecarlo import cli
+    from montecarlo.reporting.data import stored_scenario
+    from montecarlo.results.compare import compare_runs
+    out, _, second = settled_run
+    (row,) = compare_runs([out], stored_scenario)
+    s, vd = second["methods"]["cilqr"], second["methods"]["cilqr"]["verdict_detail"]
+    assert (row["verdict"], row["stopping"], row["episodes"]) == (s["verdict"], "until-settled", s["episodes"])
+    assert [row[k] for k in ("worst", "worst_rate", "worst_upper")] == [vd[k] for k in ("worst", "worst_rate",
+                                                                                       "worst_upper")]
+    assert cli.main(["compare", str(out)]) == 0
+    assert "| violated, until settled (" in capsys.readouterr().out

@@ -10,7 +10,8 @@ the summary ``cilqg validate`` prints (`weighted.run_summary`):
   trials; ``estimator`` (``crude`` or ``is``) and ``interval`` (their kind, ``exact`` or
   ``asymptotic``): an importance-sampled run's rates, intervals and verdict are the weighted ones
   (`montecarlo.results.weighted`), its replan shares, passage, times and costs those of the episodes
-  as drawn;
+  as drawn; ``stopping``: ``until-settled`` for a run that stops when settled, whose verdict is its
+  anytime-valid test's over the episodes it looked at (the other columns count every stored one);
 * the episode-violation rate, the shares of infeasible (unrecovered) and of recovered replans
   (`stats.replan_mix`, notes N30), and in the JSON (``blocked_replans``) the share of replans whose
   plan did not get past an obstacle;
@@ -32,6 +33,7 @@ import numpy as np
 
 from scenarios.scenario import Scenario
 
+from .sequential import FIXED_N, UNTIL_SETTLED
 from .stats import progress_summary
 from .store import Store, worker_counts, worker_text
 from .weighted import run_summary
@@ -116,6 +118,7 @@ def _row(store, method, scenario, meta):
         "worst": vd["worst"], "worst_rate": vd["worst_rate"], "worst_lower": vd["worst_lower"],
         "worst_upper": vd["worst_upper"], "verdict": s["verdict"], "no_verdict": s.get("no_verdict"),
         "undersampled": vd.get("undersampled"), "pairs": vd["pairs"], "estimator": s["estimator"]["name"],
+        "stopping": (s.get("stopping") or {}).get("rule", FIXED_N),
         "interval": vd.get("interval") or s["rate_intervals"]["episode_violation"]["kind"],
         "episode_violation": s["episode_violation"]["rate"],
         "infeasible_replans": (s.get("replans") or {}).get("infeasible"),
@@ -153,9 +156,10 @@ def _pct(x, digits=2):
 def _verdict(r):
     """The verdict cell: the verdict with the pairs left out for too few trials, or why there is none."""
     left = "" if r["undersampled"] is None else f" ({r['undersampled']} of {r['pairs']})"
+    rule = ", until settled" if r["stopping"] == UNTIL_SETTLED else ""
     if r["verdict"] is None:
-        return "no verdict" + (f": {r['no_verdict']}" if r["no_verdict"] else left)
-    return r["verdict"] + left
+        return "no verdict" + (f": {r['no_verdict']}" if r["no_verdict"] else rule + left)
+    return r["verdict"] + rule + left
 
 
 def format_comparison(rows):

@@ -54,7 +54,7 @@ from scipy.optimize import brentq
 from scipy.special import betaln
 from scipy.stats import beta
 
-from .stats import SUMMARIZE_KEYS, summarize
+from .stats import SUMMARIZE_KEYS, label_crude, summarize
 
 __all__ = ["PRIOR_STRENGTH", "DEFAULT_ALPHA", "FIXED_N", "UNTIL_SETTLED", "TEST", "prior", "threshold",
            "log_m_plus", "log_m_minus", "boundaries", "min_trials_to_hold", "confidence_band", "pair_counts",
@@ -285,7 +285,7 @@ def prefix_summary(store, method, n, p, state_names, pairs, alpha=DEFAULT_ALPHA,
     if int(sel.sum()) != n:
         raise ValueError(f"{method}: episodes 0..{n - 1} are not all in the store ({int(sel.sum())} of {n})")
     args = {key: a[key][sel] for key in SUMMARIZE_KEYS}
-    summary = summarize(**args, p=p, state_names=state_names, confidence=1.0 - alpha)
+    summary = label_crude(summarize(**args, p=p, state_names=state_names, confidence=1.0 - alpha))
     counts, trials = pair_counts(args["episodes_ok"], args["state_viol"], args["valid"])
     vd = sequential_verdict(counts, trials[:, None], n, 1.0 - p, pairs, alpha, max_episodes)
     if vd["worst"] is not None:

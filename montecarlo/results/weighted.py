@@ -27,6 +27,7 @@ worst_pair, any, proposal}`` (the full `is_estimate` dicts of the worst pair and
 import numpy as np
 
 from .rare import INSUFFICIENT, MAX_RELATIVE_SE, MIN_FAILURE_ESS, is_estimate
+from .sequential import STATE_KEY, sequential_summary
 from .stats import NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, method_summary, rate_intervals, sidak, summarize
 from ..words import counted
 
@@ -72,10 +73,14 @@ def method_weighted_summary(store, method, meta, p=None, state_names=None, confi
 
 def run_summary(store, method, meta, scenario):
     """The summary of ``method`` in a run's ``store`` that ``cilqg validate`` prints (and ``cilqg
-    compare`` shows): `method_weighted_summary` for an importance-sampled run, else the crude
-    `method_summary` with the ``scenario``'s progress (``meta``: the run's metadata)."""
+    compare`` shows): `method_weighted_summary` for an importance-sampled run, the until-settled
+    test's `sequential_summary` (over the episodes it looked at) for a run that stops when settled,
+    else the crude `method_summary` with the ``scenario``'s progress (``meta``: the run's metadata)."""
     if is_weighted(meta):
         return method_weighted_summary(store, method, meta, p=scenario.p)
+    state = meta.get(STATE_KEY)
+    if isinstance(state, dict) and method in (state.get("methods") or {}):
+        return sequential_summary(store, method, state, scenario.p, meta["state_names"])
     return method_summary(store, method, p=scenario.p, state_names=meta["state_names"], scenario=scenario)
 
 
