@@ -230,6 +230,14 @@ def test_log_sample_records_the_chosen_episodes(reference, tmp_path):
     assert meta["log_policy"] == "sample:2" and [r["log_policy"] for r in meta["resumes"]] == ["none"]
     assert meta["workers"] == 1 and [(r["workers"], r["backend"]) for r in meta["resumes"]] == [(1, "loky")]
 
+    # a resume under the run's own sample:K, with more episodes, keeps its draw: K recordings in all
+    # (it drew K of the new count again, and recorded up to 2K)
+    res = run_campaign(reference_scenario(reference), "cilqg", 12, 1, 5, out, resume=True, progress=False)
+    assert res["log_policy"] == "sample:2" and res["episodes_run"] == 6
+    with Store(out) as st:
+        assert {r["idx"] for r in st.episode_rows("cilqg") if r["mcap"] or r["rrd"]} == chosen
+        assert st.run_meta()["log_sample"] == sorted(chosen)
+
 
 # ------------------------------------------------------------------ the command line
 @pytest.mark.parametrize("flags, needle", [

@@ -206,7 +206,8 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
         run_dir = run_dir or check_writable("--out (default)", default_run_dir(scenario.name))
     _check_episodes(episodes, scenario)
     spec = check_estimator(estimator, pilot, stored, run_dir, scenario)
-    policy = parse_log_policy(log, episodes, seed)
+    policy = parse_log_policy(log, episodes, seed, (stored or {}).get("log_sample") if
+                              log == (stored or {}).get("log_policy") else None)
     pending = {m: [i for i in range(episodes) if i not in finished.get(m, ())] for m in methods}
 
     # Workers: no more than the cores, nor than the episodes to run (each worker runs one at a time).
@@ -291,7 +292,8 @@ def _write_meta(store, plan, scenario, argv, workers, backend, extra=None):
             "dt": scenario.dt, "state_names": state_constraint_names(scenario), "created": now,
             "machine": {"platform": platform.platform(), "python": platform.python_version(),
                         "cpu_count": os.cpu_count()},
-            "argv": list(argv), "log_policy": plan["policy"].spec, "workers": workers, "backend": backend,
+            "argv": list(argv), "log_policy": plan["policy"].spec, "log_sample": sorted(plan["policy"].sample),
+            "workers": workers, "backend": backend,
             "store_version": 1, "resumes": []})
         return
     methods = list(dict.fromkeys(list(stored.get("methods") or []) + plan["methods"]))

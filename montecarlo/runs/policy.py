@@ -34,8 +34,10 @@ class LogPolicy:
         return self.maybe(result.index)
 
 
-def parse_log_policy(spec, episodes, seed):
-    """`LogPolicy` of a ``--log`` value; a bad value is a usage error naming the flag."""
+def parse_log_policy(spec, episodes, seed, drawn=None):
+    """`LogPolicy` of a ``--log`` value; a bad value is a usage error naming the flag.  ``sample:K`` draws K
+    of the ``episodes`` with the ``seed``, or keeps the indices ``drawn`` when the run drew them already
+    (a resume, even one with more episodes, records no others: K in all)."""
     spec = str(spec).strip()
     if spec in ("none", "violations", "all"):
         return LogPolicy(spec)
@@ -49,6 +51,6 @@ def parse_log_policy(spec, episodes, seed):
             raise UsageError(f"--log sample:K: K must be an integer >= 1, got {raw!r}")
         if k > episodes:
             raise UsageError(f"--log sample:{k}: K must not exceed the {episodes} episodes per method")
-        idx = np.random.default_rng(seed).choice(episodes, k, replace=False)
+        idx = np.random.default_rng(seed).choice(episodes, k, replace=False) if drawn is None else drawn
         return LogPolicy("sample", k, frozenset(int(i) for i in idx))
     raise UsageError(f"--log: expected none, violations, sample:K or all, got {spec!r}")
