@@ -27,8 +27,8 @@ from .. import package_version  # noqa: E402
 from ..errors import UsageError  # noqa: E402
 from . import figures, optimality, planning, replay, report, timing, validate  # noqa: E402
 
-if _LOADING:
-    signal.signal(signal.SIGINT, _previous_handler)
+if _LOADING:  # (None: a handler not set from Python, which Python cannot set back)
+    signal.signal(signal.SIGINT, signal.default_int_handler if _previous_handler is None else _previous_handler)
 
 #: name -> (adapter module, help); each module has ``add_<name>_arguments(p)`` and ``run_<name>(args)``.
 SUBCOMMANDS = {
