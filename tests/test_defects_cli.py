@@ -232,3 +232,24 @@ def test_a_finished_campaign_leaves_its_store_alone_in_its_folder(small_scenario
         assert rc == 0
         # before: campaign.sqlite-wal and -shm too, left by the read-only look at the failures
         assert sorted(p.name for p in out.iterdir()) == ["campaign.sqlite"]
+
+
+def test_plan_says_when_a_chance_constraint_does_not_hold_and_never_prints_minus_zero(capsys):
+    rc, out, _ = run_cli(["plan", "two-static", "--method", "cilqr"], capsys)  # untightened: over the margin
+    assert rc == 0 and "(> 0: a state chance constraint does not hold under the closed-loop belief)" in out
+    assert "holds as planned" not in out
+    rc, out, _ = run_cli(["plan", "two-static", "--refine"], capsys)  # an active constraint: a margin of -1e-9
+    assert rc == 0 and "-0.0000" not in out and "chance_margin  +0.0000  (<= 0: every state" in out
+
+
+@pytest.mark.slow
+def test_until_settled_and_weighted_summaries_say_how_far_the_vehicles_got(small_scenario, tmp_path, capsys):
+    """validate printed "reached stop distance / mean time  -" for both: their summaries had no progress."""
+    for extra in (["--until-settled", "--batch", "4", "--max-episodes", "4"],
+                  ["--estimator", "is", "--pilot", "20", "--episodes", "4"]):
+        out = tmp_path / extra[0].strip("-")
+        rc, stdout, _ = run_cli(["validate", small_scenario, "--methods", "cilqr", "--jobs", "1", "--out", out,
+                                 "--json", *extra], capsys)
+        assert rc == 0
+        progress = json.loads(stdout)["methods"]["cilqr"]["progress"]
+        assert 0.0 <= progress["reached_stop"] <= 1.0, extra

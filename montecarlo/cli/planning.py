@@ -54,6 +54,17 @@ def add_plan_arguments(p):
     p.add_argument("--refine", action="store_true", help=REFINE_HELP)
 
 
+def _margin(value):
+    """A margin to four decimals, ``+0.0000`` for one that rounds to zero (never ``-0.0000``)."""
+    return f"{value if abs(value) >= 5e-5 else 0.0:+.4f}"
+
+
+def _holds(margin, kind):
+    """What a plan's largest margin of ``kind`` says: every such chance constraint holds (<= 0) or not."""
+    return (f"<= 0: every {kind} chance constraint holds" if margin <= 0.0 else
+            f"> 0: a {kind} chance constraint does not hold")
+
+
 def run_plan(args):
     (method,) = method_names(args.method, flag="--method", allow_many=False)
     if args.plot is not None:
@@ -76,12 +87,12 @@ def run_plan(args):
         print(f"  the plan stops before it gets past {plan.blocked_by}")
     if plan.not_refined:
         print(f"  not refined (--refine): {plan.not_refined}")
-    chance = out["chance_margin"]
+    chance, control = out["chance_margin"], out["control_margin"]
     if np.isfinite(chance):
-        print(f"  chance_margin  {chance:+.4f}  (<= 0: every state chance constraint holds as planned)")
+        print(f"  chance_margin  {_margin(chance)}  ({_holds(chance, 'state')} under the closed-loop belief)")
     else:
         print("  chance_margin  -        (the scenario has no state chance constraint)")
-    print(f"  control_margin {out['control_margin']:+.4f}  (<= 0: every control chance constraint holds)")
+    print(f"  control_margin {_margin(control)}  ({_holds(control, 'control')})")
     print(f"  speed min/end  {v.min():.2f} / {v[-1]:.2f} m/s, final position "
           f"({out['states'][-1][0]:.1f}, {out['states'][-1][1]:.1f})")
     if args.plot is not None:

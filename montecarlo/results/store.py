@@ -51,6 +51,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..records import EPISODE_OK
+from ..words import counted
 
 __all__ = ["STORE_FILENAME", "RUN_KEYS", "Store", "NotAStore", "store_path", "has_store", "error_line"]
 
@@ -130,7 +131,7 @@ def episodes_text(counts, requested=None):
     cilqg 27, cilqg-cl 26 stored (at most 30 requested)``; ``requested`` None: nothing was fixed in
     advance (until settled)."""
     if requested is not None and counts and all(n == int(requested) for n in counts.values()):
-        return f"{int(requested)} episodes per method"
+        return f"{counted(int(requested), 'episode')} per method"
     each = ", ".join(f"{m} {n}" for m, n in counts.items())
     return f"episodes per method: {each}" + ("" if requested is None else f" stored (at most {requested} requested)")
 

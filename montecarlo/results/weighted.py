@@ -28,7 +28,8 @@ import numpy as np
 
 from .rare import INSUFFICIENT, MAX_RELATIVE_SE, MIN_FAILURE_ESS, is_estimate
 from .sequential import STATE_KEY, sequential_summary
-from .stats import NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, method_summary, rate_intervals, sidak, summarize
+from .stats import (NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, method_summary, progress_summary, rate_intervals, sidak,
+                    summarize)
 from ..words import counted
 
 __all__ = ["weighted_summary", "is_weighted", "method_weighted_summary", "run_summary", "ASYMPTOTIC"]
@@ -76,12 +77,18 @@ def run_summary(store, method, meta, scenario):
     compare`` shows): `method_weighted_summary` for an importance-sampled run, the until-settled
     test's `sequential_summary` (over the episodes it looked at) for a run that stops when settled,
     else the crude `method_summary` with the ``scenario``'s progress (``meta``: the run's metadata)."""
-    if is_weighted(meta):
-        return method_weighted_summary(store, method, meta, p=scenario.p)
     state = meta.get(STATE_KEY)
-    if isinstance(state, dict) and method in (state.get("methods") or {}):
-        return sequential_summary(store, method, state, scenario.p, meta["state_names"])
-    return method_summary(store, method, p=scenario.p, state_names=meta["state_names"], scenario=scenario)
+    if is_weighted(meta):
+        s, looked = method_weighted_summary(store, method, meta, p=scenario.p), None
+    elif isinstance(state, dict) and method in (state.get("methods") or {}):
+        s = sequential_summary(store, method, state, scenario.p, meta["state_names"])
+        looked = int(state["methods"][method]["episodes"])
+    else:
+        return method_summary(store, method, p=scenario.p, state_names=meta["state_names"], scenario=scenario)
+    a = store.arrays(method)  # the progress of the episodes as drawn (those the test looked at)
+    sel = np.ones(len(a["index"]), bool) if looked is None else np.asarray(a["index"]) < looked
+    s["progress"] = progress_summary(a["episodes_ok"][sel], a["valid"][sel], scenario.episode_steps, scenario.dt)
+    return s
 
 
 def weighted_summary(arrays, weights, p, state_names, proposal, confidence=0.95):

@@ -28,8 +28,9 @@ import time
 from ..errors import UsageError
 from ..names import state_constraint_names
 from ..results.sequential import (DEFAULT_ALPHA, STATE_KEY, TEST, UNTIL_SETTLED, min_trials_to_hold, prefix_summary,
-                                  prior, sequential_summary, threshold)
+                                  prior, threshold)
 from ..results.store import Store, has_store
+from ..results.weighted import run_summary
 from .campaign import _check_episodes, _check_int, _plan, _resume_hint, run_campaign
 
 __all__ = ["run_until_settled", "stops_when_settled", "DEFAULT_MAX_EPISODES", "DEFAULT_BATCH", "KEY"]
@@ -145,7 +146,7 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
                   file=sys.stderr)
             exc.resume_hint_printed = True
         raise
-    return _result(run_dir, scenario, names, state, methods, plan, last, n_run, time.perf_counter() - t0, backend)
+    return _result(run_dir, scenario, state, methods, plan, last, n_run, time.perf_counter() - t0, backend)
 
 
 def stops_when_settled(out):
@@ -163,13 +164,13 @@ def _stored_prefix(run_dir, methods, n):
         return all(set(range(n)) <= st.finished(m) for m in methods)
 
 
-def _result(run_dir, scenario, names, state, methods, plan, last, n_run, elapsed, backend):
+def _result(run_dir, scenario, state, methods, plan, last, n_run, elapsed, backend):
     """The ``--json`` dict: `run_campaign`'s fields, each method summarised over its test's episodes."""
     out = {}
     with Store(run_dir) as st:
         meta = st.run_meta()
         for m in methods:
-            out[m] = sequential_summary(st, m, state, scenario.p, names)
+            out[m] = run_summary(st, m, {**meta, KEY: state}, scenario)  # validate's and compare's summary
         store_file = str(st.path)
     return {
         "run_dir": str(run_dir), "store": store_file, "scenario": scenario.name, "p": scenario.p,
