@@ -72,6 +72,13 @@ def test_compare_rows_and_cli(scenario_file, tmp_path, capsys):
     assert cli.main(["compare", str(out), os.path.relpath(out)]) == 2
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err.count("\n") == 1 and "the same run directory as" in captured.err
+    # two runs of the same methods: each row says which run it is (they looked the same before)
+    other = tmp_path / "other"
+    run_campaign(scenario_file, "cilqr", 2, 1, 1, other, progress=False)
+    assert cli.main(["compare", str(out), str(other)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| run | scenario | method |")
+    assert [ln.split(" | ")[0] for ln in table[2:]] == [f"| {out}", f"| {out}", f"| {other}"]
 
 
 def test_compare_without_a_store_is_one_line_and_exit_2(tmp_path, capsys):

@@ -1,6 +1,6 @@
 """Methods side by side, from one or more run directories: the numbers a sign-off compares.
 
-Per (scenario, method) row, from the store alone (the scenario is rebuilt from its stored text), in
+Per (run directory, scenario, method) row (``run``: the directory as given), from the store alone (the scenario is rebuilt from its stored text), in
 the summary ``cilqg validate`` prints (`weighted.run_summary`):
 
 * ``episodes`` (measured) and ``failed_episodes`` (recorded with status error, left out of every
@@ -145,7 +145,7 @@ def compare_runs(run_dirs, load_scenario):
             meta = store.run_meta()
             scenario = load_scenario(meta)
             for method in meta.get("methods") or []:
-                rows.append(_row(store, method, scenario, meta))
+                rows.append({"run": str(run_dir), **_row(store, method, scenario, meta)})
     return rows
 
 
@@ -163,8 +163,10 @@ def _verdict(r):
 
 
 def format_comparison(rows):
-    """A Markdown table of `compare_runs` rows, and under it which rows are importance-sampled."""
-    head = ("| scenario | method | episodes | failed | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
+    """A Markdown table of `compare_runs` rows, and under it which rows are importance-sampled; rows of
+    several run directories begin with their ``run`` (the directory as given)."""
+    several = len({r["run"] for r in rows}) > 1
+    head = (("| run " if several else "") + "| scenario | method | episodes | failed | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
             "| episode violation | infeasible / recovered / max-iter replans | violations after those unmet "
             "| passed obstacles "
             "| time to stop (median) | progress speed | tracking cost | solve ms mean / p95 (workers at once) |")
@@ -176,7 +178,7 @@ def format_comparison(rows):
         band += " (weighted)" if r["estimator"] == "is" else ""
         t = r["time_to_stop_median_s"]
         lines.append(" | ".join([
-            f"| {r['scenario']}", r["method"], str(r["episodes"] + r["failed_episodes"]), str(r["failed_episodes"]),
+            *([f"| {r['run']}", r["scenario"]] if several else [f"| {r['scenario']}"]), r["method"], str(r["episodes"] + r["failed_episodes"]), str(r["failed_episodes"]),
             worst, band,
             _verdict(r), _pct(r["episode_violation"], 1),
             f"{_pct(r['infeasible_replans'], 1)} / {_pct(r['recovered_replans'], 1)} / "
