@@ -253,3 +253,12 @@ def test_until_settled_and_weighted_summaries_say_how_far_the_vehicles_got(small
         assert rc == 0
         progress = json.loads(stdout)["methods"]["cilqr"]["progress"]
         assert 0.0 <= progress["reached_stop"] <= 1.0, extra
+
+
+def test_a_report_names_its_store_by_its_absolute_path(small_scenario, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    run_campaign(small_scenario, "cilqr", 1, 1, 0, out, progress=False)
+    monkeypatch.chdir(tmp_path)
+    rc, _, _ = run_cli(["report", "run", "--no-screenshots"], capsys)  # a relative path, as a user types it
+    text = (out / "report.md").read_text()
+    assert rc == 0 and f"`{out / 'campaign.sqlite'}`" in text and f"cilqg replay {out} " in text

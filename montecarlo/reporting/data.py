@@ -57,9 +57,10 @@ class MethodData:
 
 
 def _store_file(run_dir):
-    """``(run_dir, store file)`` of a run directory or of a store file given directly."""
+    """``(run_dir, store file)``, absolute (the report's commands work from any folder), of a run
+    directory or of a store file given directly."""
     raw = str(run_dir)
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).absolute()
     if run_dir.suffix in (".sqlite", ".sqlite3", ".db") and run_dir.is_file():
         return run_dir.parent, run_dir
     if not run_dir.exists():
