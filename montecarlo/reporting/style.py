@@ -67,11 +67,13 @@ def pyplot():
 
 def save_png(fig, path, dpi):
     """Write ``fig`` as a PNG at ``path`` atomically (`montecarlo.files.atomic_write`) and close it,
-    also when the save fails; returns ``path``."""
+    also when the save fails; returns ``path``.  The picture is cut to what is drawn, labels and
+    legends beside the axes included (``bbox_inches="tight"``: a layout engine cannot always fit them
+    around axes of a fixed aspect, and cut the fan plot's y label and legend)."""
     import matplotlib.pyplot as plt
     try:
         with atomic_write(path, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=dpi)
+            fig.savefig(fh, format="png", dpi=dpi, bbox_inches="tight", pad_inches=0.08)
     finally:
         plt.close(fig)
     return path
