@@ -262,3 +262,5 @@ def test_a_report_names_its_store_by_its_absolute_path(small_scenario, tmp_path,
     rc, _, _ = run_cli(["report", "run", "--no-screenshots"], capsys)  # a relative path, as a user types it
     text = (out / "report.md").read_text()
     assert rc == 0 and f"`{out / 'campaign.sqlite'}`" in text and f"cilqg replay {out} " in text
+    # the violated steps by replan status list CILQR too (its plans expect nothing: no belief), as its plot does
+    assert "| `cilqr` | `converged` | " in text and " | — | — | " in text

@@ -382,11 +382,14 @@ def section_calibration(doc, data, cals, p, rel, risks=None, names=(), by_replan
                    "step k", "rate at k: observed / expected"), rows)
     doc.img(rel("by_replan"), "Violated steps per step, by the status of the replan that led to them")
     rows = []
-    for md in data:
-        by = (by_replan or {}).get(md.name, {})
+    for md in data:  # a method whose plans expect nothing (CILQR: no belief) has its steps and violations only
+        by = (by_replan or {}).get(md.name) or {
+            name: {"steps": v["steps"], "observed": v["violated"], "predicted": None}
+            for name, v in (md.s.get("violations_by_replan") or {}).items() if v["steps"]}
         steps, seen = sum(v["steps"] for v in by.values()), sum(v["observed"] for v in by.values())
         rows += [(f"`{md.name}`", f"`{name}`", f"{v['steps']} ({v['steps'] / steps:.1%})", v["observed"],
-                  f"{v['predicted']:.1f}", f"{v['observed'] / v['predicted']:.2f}" if v["predicted"] > 0 else "—",
+                  "—" if v["predicted"] is None else f"{v['predicted']:.1f}",
+                  f"{v['observed'] / v['predicted']:.2f}" if v["predicted"] else "—",
                   f"{v['observed'] / seen:.1%}" if seen else "—") for name, v in by.items()]
     if rows:
         doc.p("The same by the status of the replan whose control led to the step: the steps after replans that "
