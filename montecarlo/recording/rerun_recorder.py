@@ -12,11 +12,12 @@ import warnings
 
 import numpy as np
 
+from ..names import state_constraint_names
 from .base import APPLICATION_ID, RecorderBase, recording_id, seed_json
 from .rerun_blueprint import cleanup_orphaned_streams, copy_recording, save_with_blueprint, stream_with_blueprint
-from .scene import (COLLISION_RGB, EGO_EST_RGB, EGO_TRUE_RGB, MARGIN_RGB, MOVING_PATH_RGB, MOVING_PRED_RGB,
-                    MOVING_RGB, OBSTACLE_RGB, PLAN_ELLIPSE_RGB, PLAN_RGB, REFERENCE_RGB, TRAIL_RGB, closed,
-                    hatch_polygon, scene_bounds)
+from .scene import (COLLISION_RGB, CONTROL_MARGIN_RGBS, EGO_EST_RGB, EGO_TRUE_RGB, MARGIN_RGB, MOVING_PATH_RGB,
+                    MOVING_PRED_RGB, MOVING_RGB, OBSTACLE_RGB, PLAN_ELLIPSE_RGB, PLAN_RGB, REFERENCE_RGB,
+                    STATE_MARGIN_RGBS, TRAIL_RGB, closed, hatch_polygon, scene_bounds)
 
 __all__ = ["RerunRecorder"]
 
@@ -86,6 +87,10 @@ class RerunRecorder(RecorderBase):
                   "metrics/curvature_max": ("curvature_max", REFERENCE_RGB),
                   "metrics/curvature_min": ("curvature_min", REFERENCE_RGB),
                   "metrics/solve_ms": ("solve_ms", MOVING_RGB)}
+        series.update({f"metrics/margin/{name}": (name, STATE_MARGIN_RGBS[i % len(STATE_MARGIN_RGBS)])
+                       for i, name in enumerate(self.state_names or state_constraint_names(self.scenario))})
+        series.update({f"metrics/margin/{name}": (name, CONTROL_MARGIN_RGBS[i % len(CONTROL_MARGIN_RGBS)])
+                       for i, name in enumerate(self.control_names)})
         for ent, (name, rgb) in series.items():
             out.append((ent, rr.SeriesLines(names=name, colors=[rgb])))
         out.append(("state/true", rr.SeriesLines(names=["px", "py", "v", "theta"])))

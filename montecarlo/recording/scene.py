@@ -27,6 +27,10 @@ MOVING_RGB = (235, 160, 30)
 MOVING_PRED_RGB = (250, 215, 120)
 MOVING_PATH_RGB = (110, 95, 60)
 COLLISION_RGB = (255, 0, 255)
+#: The margins plot's lines: strong, distinct colours for the state constraints (in their order), greys
+#: for the control bounds, so that an obstacle's margin is never mistaken for a bound's.
+STATE_MARGIN_RGBS = ((220, 50, 50), (40, 110, 230), (30, 170, 80), (170, 70, 210), (240, 140, 20), (0, 170, 190))
+CONTROL_MARGIN_RGBS = ((150, 150, 150), (115, 115, 115), (185, 185, 185), (90, 90, 90))
 
 
 
