@@ -480,3 +480,18 @@ def test_no_thread_leak(tmp_path, scenario):
         ep.index = 100 + i
         record_episode(tmp_path, scenario, ep)
     assert len(os.listdir("/proc/self/task")) <= before + 2
+
+
+def test_the_margins_plot_colours_are_not_scene_colours():
+    """Each margin has its own colour in the plots (the viewer's defaults made an obstacle's margin and a
+    control bound the same green), and none of them, nor any blend of one with the dark background,
+    lies within the tolerance of a colour of the scene: the tests that count the scene's pixels stay right."""
+    plot = scene_mod.STATE_MARGIN_RGBS + scene_mod.CONTROL_MARGIN_RGBS
+    assert len(set(plot)) == len(plot)
+    scene = [v for k, v in vars(scene_mod).items() if k.endswith("_RGB")]
+    background = np.array([13, 13, 13])
+    for rgb in plot:
+        for a in np.linspace(0.05, 1.0, 400):
+            blend = a * np.array(rgb) + (1.0 - a) * background
+            near = [s for s in scene if np.all(np.abs(blend - np.array(s)) <= 12)]
+            assert not near, (rgb, a, near)

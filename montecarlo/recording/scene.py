@@ -27,10 +27,11 @@ MOVING_RGB = (235, 160, 30)
 MOVING_PRED_RGB = (250, 215, 120)
 MOVING_PATH_RGB = (110, 95, 60)
 COLLISION_RGB = (255, 0, 255)
-#: The margins plot's lines: strong, distinct colours for the state constraints (in their order), greys
-#: for the control bounds, so that an obstacle's margin is never mistaken for a bound's.
-STATE_MARGIN_RGBS = ((220, 50, 50), (40, 110, 230), (30, 170, 80), (170, 70, 210), (240, 140, 20), (0, 170, 190))
-CONTROL_MARGIN_RGBS = ((150, 150, 150), (115, 115, 115), (185, 185, 185), (90, 90, 90))
+#: The margins plot's lines: strong, distinct colours for the state constraints (in their order), bluish
+#: greys for the control bounds, so that an obstacle's margin is never mistaken for a bound's.  None of
+#: them, nor their blends with the dark background, is a colour of the scene (`scene_share` counts those).
+STATE_MARGIN_RGBS = ((160, 90, 250), (0, 200, 210), (235, 225, 40), (170, 240, 40), (90, 200, 255), (255, 110, 180))
+CONTROL_MARGIN_RGBS = ((150, 150, 190), (110, 110, 150), (175, 175, 235), (90, 90, 125))
 
 
 
