@@ -228,7 +228,7 @@ def test_log_sample_records_the_chosen_episodes(reference, tmp_path):
         meta = st.run_meta()
         assert {r["idx"] for r in st.episode_rows("cilqg") if r["mcap"] or r["rrd"]} == chosen
     assert meta["log_policy"] == "sample:2" and [r["log_policy"] for r in meta["resumes"]] == ["none"]
-    assert meta["workers"] == 1 and [(r["workers"], r["backend"]) for r in meta["resumes"]] == [(1, "loky")]
+    assert meta["workers"] == 1 and [(r["workers"], r["backend"]) for r in meta["resumes"]] == [(1, "in-process")]
 
     # a resume under the run's own sample:K, with more episodes, keeps its draw: K recordings in all
     # (it drew K of the new count again, and recorded up to 2K)

@@ -417,6 +417,24 @@ def test_resume_of_a_read_only_store_exits_2_and_reads_work(finished_run, scenar
         assert sorted(p.name for p in ro.iterdir()) == files  # no -wal/-shm left behind
 
 
+def test_readers_leave_a_finished_run_as_they_found_it(finished_run, tmp_path, capsys):
+    """compare, report and a read-only `Store` leave no ``-wal``/``-shm`` file beside the store of a
+    finished campaign (a ``mode=ro`` connection may not delete the ones it creates)."""
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    assert sorted(p.name for p in run.iterdir()) == ["campaign.sqlite"]
+    before = rows(run)
+    assert cli.main(["compare", str(run)]) == 0
+    assert cli.main(["report", str(run), "--no-screenshots"]) == 0
+    capsys.readouterr()
+    with Store(run, readonly=True) as st:
+        assert st.count() == 3
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):   # a reader cannot write
+            st._db.execute("DELETE FROM episodes")
+    assert not [p.name for p in run.iterdir() if p.name.startswith("campaign.sqlite-")]
+    assert rows(run) == before
+
+
 def test_read_only_store_left_by_a_killed_campaign_reads_its_wal(finished_run, tmp_path):
     """A killed campaign leaves committed episodes in ``campaign.sqlite-wal``: read-only readers
     on read-only media must see them (not silently read the main file alone)."""
@@ -460,10 +478,12 @@ def test_jobs_clamped_to_the_work(scenario_file, tmp_path, monkeypatch, capsys):
     assert cli.main(["validate", scenario_file, "--methods", "gbsp", "--episodes", "2", "--jobs", "16",
                      "--out", str(tmp_path / "run"), "--json"]) == 0
     captured = capsys.readouterr()
-    assert json.loads(captured.out)["jobs"] == 2 and started == [2]
+    out = json.loads(captured.out)
+    assert out["jobs"] == 2 and out["backend"] == "loky" and started == [2]
     assert "--jobs 16 clamped to 2 (2 episodes to run)" in captured.err
     res = run_campaign(scenario_file, "gbsp", 1, 16, 0, tmp_path / "one", progress=False)
-    assert res["jobs"] == 1 and started == [2]  # a single episode runs in this process
+    # a single episode runs in this process, and the result says so rather than naming a pool that never started
+    assert res["jobs"] == 1 and res["backend"] == "in-process" and started == [2]
 
 
 # ------------------------------------------------------------------ 7. Dask without workers; the resume hint

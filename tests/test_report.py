@@ -113,7 +113,7 @@ def test_every_section_and_the_store_numbers(campaign, md_report):
         s = sums[r[0].strip("`")][0]
         assert r[2] == f"{s['solve_ms']['p50']:.3f}" and r[5] == f"{s['solve_ms']['max']:.3f}"
     # ... taken with how many workers at once: the campaign ran in-process
-    assert meta["workers"] == 1 and meta["backend"] == "loky"
+    assert meta["workers"] == 1 and meta["backend"] == "in-process"
     assert f"Timed with 1 worker process at once (this run) on a {meta['machine']['cpu_count']}-core machine." \
         in text and "| workers at once (run / each resume) | 1 |" in text
 
@@ -307,15 +307,24 @@ def test_the_violations_by_replan_table_comes_from_the_stored_statuses(campaign,
     from montecarlo.reporting.data import stored_scenario
     _, text = md_report
     header, rows = _table_rows(text, "method | replan status | steps")
+    assert {r[0].strip("`") for r in rows} == set(METHODS)   # CILQR too, with what its steps were
     with Store(campaign) as st:
         obstacles = stored_scenario(st.run_meta()).obstacles
-        by = risk_by_replan(st.arrays("cilqg"), obstacles)
-    assert [r[1].strip("`") for r in rows] == list(by) and {r[0].strip("`") for r in rows} == {"cilqg"}
-    seen = sum(v["observed"] for v in by.values())
-    for r in rows:
-        v = by[r[1].strip("`")]
+        by = {m: risk_by_replan(st.arrays(m), obstacles) for m in METHODS}
+        a = st.arrays("cilqr")
+    mine = [r for r in rows if r[0] == "`cilqg`"]
+    assert [r[1].strip("`") for r in mine] == list(by["cilqg"])
+    seen = sum(v["observed"] for v in by["cilqg"].values())
+    for r in mine:
+        v = by["cilqg"][r[1].strip("`")]
         assert r[2].startswith(f"{v['steps']} (") and int(r[3]) == v["observed"] and r[4] == f"{v['predicted']:.1f}"
         assert r[6] == (f"{v['observed'] / seen:.1%}" if seen else "—")
+    # CILQR's plans carry no belief: its rows count its steps and violations, and expect nothing
+    theirs = [r for r in rows if r[0] == "`cilqr`"]
+    assert theirs and all(r[4] == "—" and r[5] == "—" for r in theirs)
+    sel = a["valid"] & a["episodes_ok"][:, None]
+    assert sum(int(r[2].split(" ")[0]) for r in theirs) == int(sel.sum())
+    assert sum(int(r[3]) for r in theirs) == int((sel & a["state_viol"].any(axis=2)).sum())
 
 
 def test_the_expected_violations_table_comes_from_the_stored_predictions(campaign, md_report):

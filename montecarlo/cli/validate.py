@@ -207,9 +207,8 @@ def format_table(summary):
 
 def _failure_lines(store_file, limit=5):
     """A few ``failed episode method-index: error line`` of failed episodes, from the store the campaign
-    has just written (opened as its writer: the last connection to close removes SQLite's ``-wal`` and
-    ``-shm`` files, which a read-only one leaves beside the store)."""
-    with Store(store_file) as st:
+    has just written."""
+    with Store(store_file, readonly=True) as st:
         bad = st.failures(limit=limit)
         n_bad = st.count(failed=True)
     out = [f"failed episode {m}-{i}: {line}" for m, i, line in bad]

@@ -186,13 +186,27 @@ _STORE_TABLES = {"run", "episodes", "steps"}
 
 
 def _connect_readonly(path):
-    """A read-only connection: ``mode=ro`` where the folder is writable (a live campaign's WAL is
-    read) or where a ``-wal`` file holds committed episodes not yet copied into the main file (a
-    killed campaign's: SQLite reads it through the ``-shm`` file, which must then exist);
-    ``immutable=1`` on read-only media otherwise, where SQLite could not create its ``-shm`` file."""
+    """A connection that only reads (``PRAGMA query_only``): an ordinary one where the file and its
+    folder are writable, so that the last connection to close removes the ``-wal`` and ``-shm`` files
+    as a finished campaign does (a ``mode=ro`` one leaves them behind: it may not delete them);
+    ``mode=ro`` where only the folder is writable (a live campaign's WAL is read) or where a ``-wal``
+    file holds committed episodes not yet copied into the main file (a killed campaign's: SQLite reads
+    it through the ``-shm`` file, which must then exist); ``immutable=1`` on read-only media otherwise,
+    where SQLite could not create its ``-shm`` file."""
     uri = path.resolve().as_uri()
     wal = path.with_name(path.name + "-wal")
     writable = os.access(path.parent, os.W_OK)
+    if writable and os.access(path, os.W_OK):
+        db = sqlite3.connect(str(path), isolation_level=None, timeout=30.0)
+        try:
+            db.execute("PRAGMA query_only=1")
+            db.execute("SELECT count(*) FROM sqlite_master").fetchone()  # fail here, not at the first read
+            return db
+        except sqlite3.OperationalError:  # "unable to open database file": read-only media after all
+            db.close()
+        except sqlite3.DatabaseError:
+            db.close()
+            raise
     if writable or (wal.is_file() and wal.stat().st_size > 0):
         db = sqlite3.connect(f"{uri}?mode=ro", uri=True, isolation_level=None, timeout=30.0)
         try:

@@ -333,7 +333,8 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
         plan[k] for k in ("scenario", "methods", "episodes", "jobs", "seed", "policy", "run_dir", "pending"))
     in_process = backend == "loky" and jobs == 1
     workers = dask.workers if dask is not None else jobs
-    _write_meta(store, plan, scenario, argv, workers, backend, extra_meta)
+    engine = "in-process" if in_process else backend   # what ran the episodes: `--jobs 1` starts no loky pool
+    _write_meta(store, plan, scenario, argv, workers, engine, extra_meta)
     aims = plan["aims"]
     if aims:
         save_aims(run_dir, aims)
@@ -410,7 +411,7 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
         "run_dir": str(run_dir), "store": str(store.path), "scenario": scenario.name, "p": scenario.p,
         "seed": seed, "episodes": int(meta["episodes"]), "episodes_run": committed, "elapsed_s": elapsed,
         "episodes_per_s": (committed / elapsed) if committed and elapsed > 0 else None,
-        "backend": backend, "jobs": workers, "log_policy": policy.spec, "estimator": plan["estimator"]["name"],
+        "backend": engine, "jobs": workers, "log_policy": policy.spec, "estimator": plan["estimator"]["name"],
         "failed_episodes": sum(s["failed_episodes"] for s in summaries.values()),
         "methods": summaries,
     }
