@@ -357,3 +357,28 @@ def test_the_solve_times_say_how_many_workers_ran_at_once():
                                        "? = not recorded) on a 2-core machine.")
     assert "Dask cluster" in _timed_with({"workers": 3, "backend": "dask", "machine": {"cpu_count": 2}})
     assert _timed_with({"machine": {"cpu_count": 2}}).startswith("The store does not say how many workers")
+
+
+@pytest.mark.parametrize("plot", ["plot_violation", "plot_by_replan"])
+def test_the_per_step_legends_cover_no_data(campaign, tmp_path, monkeypatch, plot):
+    """Each panel's legend lies below its axes, inside the picture: drawn inside them, it covered
+    the interval bands and bounds, which reach the top wherever few episodes reach a step."""
+    from montecarlo.reporting import plots
+    from montecarlo.reporting.data import load_campaign
+    from montecarlo.reporting.style import pyplot
+    _, _, meta, data = load_campaign(campaign)
+    seen = []
+
+    def keep(fig, path, dpi):
+        fig.canvas.draw()
+        for ax in fig.axes:
+            leg = ax.get_legend()
+            if leg is not None:
+                box, axes_box = leg.get_window_extent(), ax.get_window_extent()
+                seen.append((box.y1 <= axes_box.y0, box.y0 >= 0 and box.x0 >= 0 and box.x1 <= fig.bbox.x1))
+        pyplot().close(fig)
+        return path
+
+    monkeypatch.setattr(plots, "save_png", keep)
+    getattr(plots, plot)(data, meta["p"], meta["dt"], tmp_path / "plot.png")
+    assert len(seen) == len(data) and all(below and inside for below, inside in seen), seen

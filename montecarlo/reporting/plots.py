@@ -43,6 +43,25 @@ def _grid(plt, n, panel_w=6.0, panel_h=3.4, sharex=True, sharey=True):
     return fig, flat[:n]
 
 
+def _legend_below(ax, handles):
+    """The panel's legend under its x axis, in two columns: inside the axes it covered the data
+    (the interval bands and bounds reach the top wherever few episodes reach a step)."""
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, fontsize=7.5,
+              frameon=False)
+
+
+def _episodes_reaching(ax, t, n):
+    """The number of episodes reaching each step on a right axis; its legend handle."""
+    from matplotlib.lines import Line2D
+    tw = ax.twinx()
+    tw.step(t, n, where="mid", color="0.5", lw=1.0, ls=(0, (1, 1)))
+    tw.set_ylim(0.0, n.max() * 1.08)
+    tw.set_ylabel("episodes reaching step k [-]", color="0.4")
+    tw.tick_params(axis="y", colors="0.4")
+    tw.grid(False)
+    return Line2D([], [], color="0.5", lw=1.0, ls=(0, (1, 1)), label="episodes reaching step k (right axis)")
+
+
 def _empty_note(ax, md):
     """Say so in the panel when the method has no successful episode, or no state constraint."""
     note = (f"no successful episode ({len(md.ok)} failed)" if not md.ok.any() else
@@ -58,7 +77,7 @@ def plot_violation(data, p, dt, path):
     from matplotlib.patches import Patch
     target = 1.0 - p
     with plt.rc_context(RC):
-        fig, axes = _grid(plt, len(data), sharey=False)
+        fig, axes = _grid(plt, len(data), panel_h=4.4, sharey=False)
         for md, ax in zip(data, axes):
             n, rate, lo, hi, upper = per_step_band(md.s)
             t = step_times(len(n), dt)
@@ -82,18 +101,8 @@ def plot_violation(data, p, dt, path):
                 # scale to the steps most episodes reach; the few long episodes' wide bands may clip
                 dense = has & (n >= 0.25 * n.max())
                 ymax = max(ymax, float(np.nanmax(hi[dense])), float(np.nanmax(upper[dense])))
-            ax.set_ylim(0.0, min(1.0, ymax) * 1.55)   # the upper third for the legend
-            extra, leg_ax = [], ax
-            if np.any(has) and n[has].min() < n[has].max():
-                tw = ax.twinx()
-                tw.step(t[has], n[has], where="mid", color="0.5", lw=1.0, ls=(0, (1, 1)))
-                tw.set_ylim(0.0, n.max() / 0.6)   # below the legend
-                leg_ax = tw
-                tw.set_ylabel("episodes reaching step k [-]", color="0.4")
-                tw.tick_params(axis="y", colors="0.4")
-                tw.grid(False)
-                extra.append(Line2D([], [], color="0.5", lw=1.0, ls=(0, (1, 1)),
-                                    label="episodes reaching step k (right axis)"))
+            ax.set_ylim(0.0, min(1.0, ymax) * 1.1)
+            extra = [_episodes_reaching(ax, t[has], n[has])] if np.any(has) else []
             handles = [
                 Line2D([], [], color=md.color, lw=1.8, label="observed rate, max over constraints"),
                 Patch(fc=md.color, alpha=0.22, label="two-sided 95% interval (Clopper–Pearson)"),
@@ -104,7 +113,7 @@ def plot_violation(data, p, dt, path):
             if worst:
                 handles.append(Line2D([], [], color="k", marker="o", ls="", ms=4,
                                       label="worst (constraint, step) pair"))
-            leg_ax.legend(handles=handles + extra, loc="upper left", fontsize=7.5)
+            _legend_below(ax, handles + extra)
             ax.tick_params(labelbottom=True)
             _empty_note(ax, md)
         fig.suptitle("State-constraint violation rate per closed-loop step (true state; y-axes differ per panel)")
@@ -132,7 +141,7 @@ def plot_by_replan(data, p, dt, path):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     with plt.rc_context(RC):
-        fig, axes = _grid(plt, len(data), sharey=False)
+        fig, axes = _grid(plt, len(data), panel_h=4.4, sharey=False)
         for md, ax in zip(data, axes):
             trials, counts = by_replan_per_step(md)
             has = trials > 0
@@ -149,22 +158,13 @@ def plot_by_replan(data, p, dt, path):
             # scale to the steps most episodes reach; the few long episodes' rates may clip
             dense = has & (trials >= 0.25 * max(int(trials.max()), 1))
             top = float(below[dense].max()) if dense.any() else 0.0
-            ax.set_ylim(0.0, max(top, 2.0 * (1.0 - p)) * 1.6)   # the upper part for the legend
-            leg_ax = ax
-            if np.any(has) and trials[has].min() < trials[has].max():
-                tw = ax.twinx()
-                tw.step(t[has], trials[has], where="mid", color="0.5", lw=1.0, ls=(0, (1, 1)))
-                tw.set_ylim(0.0, trials.max() / 0.6)
-                tw.set_ylabel("episodes reaching step k [-]", color="0.4")
-                tw.tick_params(axis="y", colors="0.4")
-                tw.grid(False)
-                leg_ax = tw
-                handles.append(Line2D([], [], color="0.5", lw=1.0, ls=(0, (1, 1)),
-                                      label="episodes reaching step k (right axis)"))
+            ax.set_ylim(0.0, max(top, 2.0 * (1.0 - p)) * 1.1)
+            if np.any(has):
+                handles.append(_episodes_reaching(ax, t[has], trials[has]))
             ax.set_title(f"{md.label} ({md.s['episodes']} episodes)")
             ax.set_xlabel("time t = k·dt [s]")
             ax.set_ylabel("violated steps / episodes reaching k [-]")
-            leg_ax.legend(handles=handles, loc="upper left", fontsize=7.5)
+            _legend_below(ax, handles)
             ax.tick_params(labelbottom=True)
             _empty_note(ax, md)
         fig.suptitle("Violated steps, by the status of the replan that led to them")
