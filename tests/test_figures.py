@@ -219,6 +219,30 @@ def test_every_moving_margin_circle_is_inside_the_plan_plot(solved_builtins):
         plt.close(fig)
 
 
+def test_every_constraint_curve_reaches_its_panel(solved_builtins):
+    """Each curve of a constraint-function panel shows at least four steps, its maximum (printed in
+    its legend entry) among them: Fig. 3's Open CILQG under the closed-loop belief (max -5.18) showed
+    only a sliver at k = 50 above the panel's bottom, its legend entry had no line to point at."""
+    plt = style.pyplot()
+    seen = 0
+    for name, sc_name, _ in figures.FIGURES:
+        fig = figures.build_figure(name, solved_builtins[sc_name])
+        try:
+            for ax in fig.axes:
+                if "constraint function" not in ax.get_title():
+                    continue
+                y0, y1 = ax.get_ylim()
+                for line in ax.get_lines():
+                    y = np.asarray(line.get_ydata(), float)
+                    if y.size > 2 and np.isfinite(y).any():   # the curves, not the zero line
+                        shown = int(np.sum((y > y0) & (y < y1)))
+                        assert shown >= 4, (name, line.get_color(), np.nanmax(y), (y0, y1))
+                        seen += 1
+        finally:
+            plt.close(fig)
+    assert seen >= 9   # fig 2: 3 curves, fig 3: 3, figs 4 and 5: at least 3 between them
+
+
 def test_two_moving_obstacles_step_labels_do_not_overlap():
     """A second obstacle on the first one's path, slower, reaches at step 50 where the first is at
     step 40: their step labels sit on opposite sides of the marks, apart."""

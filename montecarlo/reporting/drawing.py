@@ -196,10 +196,20 @@ def plot_speed(ax, problem, plans, methods, title, ref_speed=None):
     ax.legend(handles=handles, loc="best")
 
 
+#: The fewest steps of each curve that a constraint-function panel shows (`plot_constraint`).
+SHOWN_STEPS = 4
+
+
 def plot_constraint(ax, problem, series, title, floor=-5.0):
-    """``series``: list of (label, values (N,), colour, linestyle, zorder); values below ``floor`` are clipped."""
+    """``series``: list of (label, values (N,), colour, linestyle, zorder); values below ``floor`` are
+    clipped, the floor lowered where a curve would show fewer than `SHOWN_STEPS` steps above it (each
+    curve's maximum, which its legend entry prints, is then on the panel with the steps around it)."""
     from matplotlib.lines import Line2D
     k = np.arange(1, problem.horizon + 1)
+    tops = [float(np.sort(v[np.isfinite(v)])[::-1][:SHOWN_STEPS][-1]) for _, v, _, _, _ in series
+            if np.isfinite(v).any()]
+    if tops:
+        floor = min(floor, min(tops) - 0.25)
     handles = []
     hi = 0.0
     lo = 0.0
