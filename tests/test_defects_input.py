@@ -363,6 +363,31 @@ def test_report_rejects_an_impossible_screenshot_timeout(timeout, logged_run, tm
     assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in logged_run.iterdir())
 
 
+def test_a_report_picture_says_which_step_it_shows(logged_run, tmp_path, monkeypatch):
+    """The report pictures each worst episode at its worst step (replay --screenshot: at its first
+    violation); its caption says which step and constraint, with the margin the table gives."""
+    from montecarlo.reporting import report as report_mod
+    run = tmp_path / "run"
+    shutil.copytree(logged_run, run)
+    taken = []
+
+    def fake_screenshot(rrd, out, timeout, step, constraint):   # the picture itself is the viewer's tests' part
+        taken.append((Path(rrd).name, step, constraint))
+        Path(out).write_bytes(b"\x89PNG\r\n\x1a\n")
+
+    monkeypatch.setattr(report_mod, "screenshot", fake_screenshot)
+    text = report_mod.write_report(run, fmt="md").read_text(encoding="utf-8")
+    text = text[text.index("## 8. Worst episodes"):]
+    assert taken
+    for rrd, step, constraint in taken:
+        idx = int(rrd.split("-")[1].split(".")[0])
+        row = next(line for line in text.splitlines() if line.startswith(f"| `cilqr` | {idx} |"))
+        margin, k, name = (c.strip() for c in row.strip("|").split("|")[2:5])
+        assert (int(k), name) == (step, constraint)
+        assert (f"CILQR episode {idx}: the Rerun viewer's picture of its recording at its worst step "
+                f"(step k = {step}, {constraint}: margin {margin} m)") in text
+
+
 def test_replay_viewer_that_cannot_start_is_an_error(logged_run, empty_cwd, monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

@@ -93,7 +93,7 @@ SEQUENTIAL_PLOT_FILES = {"sequential": "sequential_test.png"}
 
 # ============================================================================ assembly
 def _screenshots(run_dir, meta, data, worst, tmp_dir, enabled, timeout, dirname=REPORT_DIRNAME):
-    """Per method: ``[("png", idx, relpath) | ("text", idx, line)]`` for the worst recorded episodes,
+    """Per method: ``[("png", idx, relpath, where) | ("text", idx, line)]`` for the worst recorded episodes,
     each picture taken at the episode's worst step and framed on the vehicle and that constraint."""
     out = {}
     for md in data:
@@ -116,7 +116,8 @@ def _screenshots(run_dir, meta, data, worst, tmp_dir, enabled, timeout, dirname=
             try:
                 screenshot(rrd, Path(tmp_dir) / name, timeout=timeout, step=step,
                            constraint=names[cons] if cons >= 0 else None)
-                items.append(("png", idx, f"{dirname}/{name}"))
+                at = f"step k = {step}" + (f", {names[cons]}" if cons >= 0 else "") + f": margin {value:+.3f} m"
+                items.append(("png", idx, f"{dirname}/{name}", at))
             except ScreenshotUnavailable as exc:
                 items.append(("text", idx, f"Screenshot of `{md.name}` episode {idx} unavailable ({exc}); "
                                            f"recordings: {where}."))

@@ -421,8 +421,9 @@ def section_worst(doc, run_dir, meta, data, worst, shots, rel):
     for md in data:
         for item in shots.get(md.name, []):
             if item[0] == "png":
-                _, idx, relpng = item
-                doc.img(relpng, f"{md.label} episode {idx}: the Rerun viewer's picture of its recording")
+                _, idx, relpng, at = item
+                doc.img(relpng, f"{md.label} episode {idx}: the Rerun viewer's picture of its recording at its "
+                                f"worst step ({at})")
             else:
                 _, idx, line = item
                 doc.p(line)
