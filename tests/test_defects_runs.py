@@ -315,6 +315,38 @@ def test_an_in_process_campaign_stops_cleanly_in_the_middle_of_its_solves(tmp_pa
         assert "campaign interrupted;" in stderr and f"--resume --out {out} --jobs 1" in stderr
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+@pytest.mark.parametrize("backend", ["loky", "dask"])
+def test_a_ctrl_c_to_the_process_group_stops_the_workers_quietly(tmp_path, backend):
+    """A terminal's Ctrl-C reaches every process of the group, the workers too.  Each loky worker
+    crashed (``Fatal Python error: Segmentation fault``, a KeyboardInterrupt raised inside numba's
+    dispatch, and a page of stacks), and each Dask worker printed a KeyboardInterrupt traceback:
+    only the campaign's process handles it now, and stderr holds its two lines."""
+    for attempt in range(2 if backend == "loky" else 1):
+        out = tmp_path / f"run{attempt}"
+        cmd = [sys.executable, "-m", "montecarlo.cli", "validate", "two-static", "--methods", "cilqg",
+               "--episodes", "5000", "--jobs", "2", "--backend", backend, "--out", str(out)]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                                text=True, start_new_session=True, preexec_fn=_sigint_default)
+        try:
+            deadline = time.monotonic() + 900  # a cold numba cache compiles first
+            while _stored(out, "cilqg") < 2 and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert proc.poll() is None, "the run ended before the signal"
+            os.killpg(proc.pid, signal.SIGINT)
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            proc.kill()
+            proc.wait()
+            for pid in _group_members(proc.pid):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+        lines = stderr.strip().splitlines()
+        assert proc.returncode == 130, stderr[-3000:]
+        assert len(lines) == 2 and lines[0].startswith("validate two-static:"), stderr[-3000:]
+        assert lines[1].startswith("campaign interrupted;") and f"--resume --out {out}" in lines[1]
+
+
 # ------------------------------------------------------------------ 3. the default run directory stays in logs/
 @pytest.mark.parametrize("name, expected", [
     ("../../x", "x"), ("/etc/cron.d", "etc_cron.d"), ("a\0b", "a_b"), ("..", "scenario"), (".", "scenario"),

@@ -2,9 +2,11 @@
 
 Every backend yields the outcomes of one batch at a time, in completion order; the parent
 commits them.  Worker processes start with every thread pool pinned to one thread (`THREAD_VARS`):
-the parallelism is one episode per core.  Loky workers watch the parent's pid
-(`montecarlo.runs.worker.watch_parent`) and exit when it is gone; Dask's local workers do so by
-themselves.  A Dask campaign whose cluster has no worker left says so on the console and, as
+the parallelism is one episode per core.  Worker processes leave Ctrl-C, which reaches the whole
+process group, to the parent, which stops them: loky workers ignore it and watch the parent's pid
+(`montecarlo.runs.worker.start_worker`), exiting when it is gone; the workers of a local Dask
+cluster ignore it once they have started (`ignore_interrupts`) and exit by themselves.  A Dask campaign
+whose cluster has no worker left says so on the console and, as
 ``--on-workers-lost`` tells (`parse_workers_lost`), waits for one or stops (`WorkersLost`).
 """
 import contextlib
@@ -16,12 +18,14 @@ import warnings
 
 from joblib import Parallel, delayed, parallel_config
 
+from cilqg.interrupts import critical
+
 from ..errors import UsageError
 from ..words import counted
-from .worker import run_task, watch_parent
+from .worker import ignore_interrupts, run_task, start_worker
 
 __all__ = ["BACKENDS", "MAX_BATCH", "THREAD_VARS", "WORKERS_LOST_GRACE_S", "batches", "batch_size",
-           "usable_cores", "iter_inprocess", "iter_loky", "DaskBackend", "WorkersLost", "parse_workers_lost",
+           "usable_cores", "iter_inprocess", "iter_loky", "DaskBackend", "start_dask", "WorkersLost", "parse_workers_lost",
            "worker_env"]
 
 BACKENDS = ("loky", "dask")
@@ -83,8 +87,8 @@ def iter_inprocess(tasks):
 
 
 def iter_loky(tasks, jobs):
-    """Run ``tasks`` in ``jobs`` loky workers, each watching this process (`watch_parent`)."""
-    with worker_env(), parallel_config(backend="loky", inner_max_num_threads=1, initializer=watch_parent,
+    """Run ``tasks`` in ``jobs`` loky workers, each watching this process (`start_worker`)."""
+    with worker_env(), parallel_config(backend="loky", inner_max_num_threads=1, initializer=start_worker,
                                        initargs=(os.getpid(),)):
         gen = Parallel(n_jobs=jobs, return_as="generator_unordered")(delayed(run_task)(t) for t in tasks)
         try:
@@ -150,6 +154,20 @@ class _WorkerWatch:
             raise WorkersLost(f"no Dask worker on {self.backend.address} for {self.grace:g} s")
 
 
+def start_dask(scheduler, jobs):
+    """A connected `DaskBackend`.  A Ctrl-C while it starts is handled once it has (`cilqg.interrupts`):
+    a local cluster interrupted while its workers started could not be closed ("AssertionError:
+    Status.init" at exit); it is closed, and the interrupt raised."""
+    started = []
+    try:
+        critical(lambda: started.append(DaskBackend(scheduler, jobs)))()
+    except BaseException:
+        if started:
+            started[0].close()
+        raise
+    return started[0]
+
+
 class DaskBackend:
     """A Dask client: connected to ``scheduler``, or to a fresh loopback `LocalCluster` of
     ``jobs`` single-threaded worker processes."""
@@ -168,6 +186,7 @@ class DaskBackend:
                                             dashboard_address=None, silence_logs=logging.ERROR,
                                             env={v: "1" for v in THREAD_VARS})
             self.client = Client(self.cluster)
+            self.client.run(ignore_interrupts)  # Ctrl-C reaches them too; it is this process's to handle
 
     @property
     def address(self):

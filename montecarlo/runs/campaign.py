@@ -70,7 +70,7 @@ from ..results.store import Store, has_store, store_path
 from ..results.weighted import is_weighted, run_summary
 from ..warmup import warm_up
 from ..words import counted
-from .backends import (BACKENDS, DaskBackend, batch_size, batches, iter_inprocess, iter_loky, parse_workers_lost,
+from .backends import (BACKENDS, batch_size, batches, iter_inprocess, iter_loky, parse_workers_lost, start_dask,
                        usable_cores)
 from .importance import check_estimator, meta_value, prepare_aims, save_aims
 from .policy import parse_log_policy
@@ -259,7 +259,7 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
     every = list(dict.fromkeys(list((plan["stored"] or {}).get("methods") or []) + plan["methods"]))
     plan["aims"] = prepare_aims(plan["estimator"], plan["scenario"], every, plan["seed"], plan["run_dir"],
                                 plan["stored"], announce)   # an is campaign's proposals (its pilots run here)
-    dask = DaskBackend(scheduler, plan["jobs"]) if backend == "dask" else None  # connect before writing anything
+    dask = start_dask(scheduler, plan["jobs"]) if backend == "dask" else None  # connect before writing anything
     if plan["stored"] is not None:
         remove_unstored_recordings(plan["run_dir"])   # left by a run that was killed before its commits
     try:

@@ -4,11 +4,14 @@ A `Task` is everything a worker needs, small to pickle (the scenario travels as 
 A task with a ``proposal`` runs importance-sampled episodes (`montecarlo.runs.rare.weighted_streams`:
 episode ``i`` is keyed by ``(seed, i, proposal)``, the same whichever worker runs it).  `run_task`
 never raises: an exception becomes the episodes' error status, so one bad episode never ends the
-campaign's result stream.  `watch_parent` (a pool's initializer) makes a worker
-exit by itself when the campaign's process is gone, even after a SIGKILL.
+campaign's result stream.  `start_worker` (a pool's initializer) makes a worker ignore Ctrl-C,
+which the campaign's process handles by stopping its pool (a ``KeyboardInterrupt`` raised inside
+numba's dispatch crashed the workers with a segmentation fault: `cilqg.interrupts`), and
+`watch_parent` makes it exit by itself when the campaign's process is gone, even after a SIGKILL.
 """
 import hashlib
 import os
+import signal
 import threading
 import time
 import traceback
@@ -25,8 +28,8 @@ from ..warmup import warm_up
 from .policy import LogPolicy
 from .rare import weighted_streams
 
-__all__ = ["Task", "Outcome", "run_task", "record", "limit_threads", "watch_parent", "RECORD_FORMATS",
-           "ORPHAN_EXIT_STATUS"]
+__all__ = ["Task", "Outcome", "run_task", "record", "limit_threads", "start_worker", "ignore_interrupts",
+           "watch_parent", "RECORD_FORMATS", "ORPHAN_EXIT_STATUS"]
 
 RECORD_FORMATS = ("mcap", "rrd")
 
@@ -74,6 +77,20 @@ def limit_threads():
 #: Exit status of a worker that found its parent gone.
 ORPHAN_EXIT_STATUS = 3
 _WATCHED = [None]  # the pid this process's watchdog watches
+
+
+def start_worker(parent_pid):
+    """A pool worker's initializer: Ctrl-C is the parent's to handle (`ignore_interrupts`), and the
+    worker exits when its parent is gone (`watch_parent`)."""
+    ignore_interrupts()
+    watch_parent(parent_pid)
+
+
+def ignore_interrupts():
+    """SIGINT ignored in this worker process: a terminal's Ctrl-C reaches the whole process group,
+    and the campaign's process stops its workers itself (in the main thread; elsewhere nothing)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def watch_parent(parent_pid, interval=0.5):
