@@ -65,6 +65,20 @@ def test_plan_json_of_a_scenario_without_obstacles_is_json(tmp_path, capsys):
     assert rc == 0 and "chance_margin  -  " in out and "no state chance constraint" in out and "inf" not in out
 
 
+@pytest.mark.parametrize("flags, needle", [
+    (["--until-settled", "--batch", "10", "--max-episodes", "30"], "--until-settled"),
+    (["--estimator", "is", "--pilot", "20", "--episodes", "10"], "--estimator is")], ids=["until-settled", "is"])
+def test_a_scenario_without_obstacles_has_nothing_to_settle_or_aim_at(flags, needle, tmp_path, capsys):
+    """A sequential test and an importance-sampling proposal need state constraints: they crashed
+    (ZeroDivisionError over 0 pairs, after the first batch was stored, so the folder could not be
+    resumed or compared; a reshape of 0 columns) where a fixed-n run says it has no verdict."""
+    path = no_obstacles(tmp_path)
+    out = tmp_path / "run"
+    rc, _, lines = run_cli(["validate", path, "--methods", "cilqr", "--jobs", "1", "--out", out, *flags], capsys)
+    assert rc == 2 and len(lines) == 1 and needle in lines[0] and "no obstacle" in lines[0], lines
+    assert not out.exists()
+
+
 # ----------------------------------------------------------------------------- files that are not stores
 @pytest.mark.parametrize("contents", [b"hello\n", b""], ids=["not-sqlite", "empty"])
 def test_a_file_that_is_not_a_store_is_one_line_and_stays_untouched(contents, tmp_path, capsys):

@@ -86,6 +86,9 @@ def check_estimator(estimator, pilot, stored, run_dir, scenario):
     estimator = estimator or "crude"
     if pilot is not None and estimator != "is":
         raise UsageError("--pilot needs --estimator is")
+    if estimator == "is" and not state_constraint_names(scenario):
+        raise UsageError(f"--estimator is: scenario {scenario.name!r} has no obstacle, so no state constraint whose "
+                         "violations to aim at; run it crude (without --estimator)")
     if estimator == "is" and pilot is None:
         pilot = default_pilot(scenario)
     return {"name": estimator, "pilot": None if estimator == "crude" else int(pilot)}

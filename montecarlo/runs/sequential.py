@@ -108,6 +108,9 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
                          "(--estimator is); its anytime-valid test is for crude episodes")
     if resume and str((stored or {}).get("log_policy", "")).startswith("sample:"):
         raise UsageError("--until-settled --resume: the stored --log sample:K needs a fixed episode count")
+    if not state_constraint_names(scenario):
+        raise UsageError(f"--until-settled: scenario {scenario.name!r} has no obstacle, so no state constraint to test "
+                         "and no verdict to settle; run it with --episodes N for its other rates")
     state = dict((stored or {}).get(KEY) or {})
     max_episodes = max_episodes or state.get("max_episodes") or DEFAULT_MAX_EPISODES
     batch = batch or state.get("batch") or DEFAULT_BATCH
