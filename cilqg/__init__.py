@@ -1,6 +1,7 @@
 """CILQG: chance-constrained belief-space planning with a constrained iterative LQG (Algorithm 1).
 
     from cilqg import Problem, solve, shift
+    problem = Problem(...)                                 # or scenarios.loader.load("two-static").problem()
     plan = solve(problem, "cilqg")                         # or any name of METHODS
     plan = solve(problem, "cilqg", warm_start=shift(plan.controls))
 
