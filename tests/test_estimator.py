@@ -229,6 +229,8 @@ def test_record_with_the_proposal_replays_the_weighted_episode(weighted, gap_fil
     with Store(run_dir, readonly=True) as st:
         stored = [r for r in st.step_rows("cilqg") if r["idx"] == 4]
     proposal = run_dir / "proposal-cilqg.json"
+    from montecarlo.runs.importance import scenario_sha256
+    assert json.loads(proposal.read_text())["scenario_sha256"] == scenario_sha256(load(gap_file))
     out = tmp_path / "rec"
     assert cli.main(["record", gap_file, "--method", "cilqg", "--episode", "4", "--seed", "0", "--out", str(out),
                      "--proposal", str(proposal)]) == 0
@@ -304,3 +306,31 @@ def test_record_with_another_methods_proposal_is_one_line_and_exit_2(gap_file, t
     assert rc == 2 and len(err) == 1, err
     assert err[0] == f"cilqg: error: --proposal {str(path)!r}: a proposal for cilqr, not cilqg"
     assert not (tmp_path / "rec").exists()
+
+
+@pytest.mark.parametrize("change, argv, needle", [
+    ({"scenario_sha256": "0" * 64, "scenario_name": "other"}, [], "fitted on scenario 'other'"),
+    ({}, ["--seed", "5"], "the proposal of a campaign of --seed 0, not 5"),
+    ({}, ["--episode", "1500000"], "episode 1500000 is a pilot's")], ids=["scenario", "seed", "pilot-episode"])
+def test_record_with_a_proposal_of_another_campaign_is_one_line_and_exit_2(gap_file, tmp_path, capsys, change, argv,
+                                                                           needle):
+    """A proposal belongs to one campaign's scenario and seed, and draws its episodes, not its pilot's:
+    another scenario with as many noise inputs, another --seed or a pilot's index recorded an episode
+    no campaign drew, labelled importance-sampled."""
+    from montecarlo.runs.importance import scenario_sha256
+    sc = load(gap_file)
+    d = noise_dim(noise_layout(sc))
+    rec = {"format": 1, "method": "cilqg", "scenario_name": sc.name, "scenario_sha256": scenario_sha256(sc),
+           "pilot": {"episodes": 20, "first_index": 10**6, "failed": 0, "seed": 0},
+           "alphas": [0.1, 0.9], "shifts": [[0.0] * d, [0.5] * d], **change}
+    path = tmp_path / "proposal-cilqg.json"
+    path.write_text(json.dumps(rec))
+    flags = {"--episode": "0", "--seed": "0", **dict(zip(argv[::2], argv[1::2]))}
+    rc = cli.main(["record", gap_file, "--method", "cilqg", *[x for kv in flags.items() for x in kv],
+                   "--out", str(tmp_path / "rec"), "--proposal", str(path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and needle in err[0] and "--proposal" in err[0], err
+    assert not (tmp_path / "rec").exists()
+    good = {**rec, "scenario_name": sc.name, "scenario_sha256": scenario_sha256(sc)}
+    path.write_text(json.dumps(good))
+    assert read_proposal(path, sc, "cilqg", seed=0, episode=0).record == good   # the checks refused it, not the file

@@ -42,7 +42,7 @@ def run_record(args):
     sc = load(args.scenario)
     streams, info = None, None
     if args.proposal is not None:
-        aim = read_proposal(args.proposal, sc, method)
+        aim = read_proposal(args.proposal, sc, method, seed=args.seed, episode=args.episode)
         ws = weighted_streams(sc, aim.proposal, args.seed, args.episode)
         streams, info = ws.streams, {"proposal_sha256": aim.sha256, "component": int(ws.component)}
     out = Path(args.out) if args.out else Path("logs") / f"record-{safe_component(sc.name)}"

@@ -49,7 +49,6 @@ episode is recorded by the parent.
 """
 import contextlib
 import datetime as _dt
-import hashlib
 import os
 import platform
 import shlex
@@ -72,7 +71,7 @@ from ..warmup import warm_up
 from ..words import counted
 from .backends import (BACKENDS, batch_size, batches, iter_inprocess, iter_loky, parse_workers_lost, start_dask,
                        usable_cores)
-from .importance import check_estimator, meta_value, prepare_aims, save_aims
+from .importance import check_estimator, meta_value, prepare_aims, save_aims, scenario_sha256
 from .policy import parse_log_policy
 from .progress import Progress
 from .rundir import check_path_text, check_resumable, check_writable, create_store, default_run_dir
@@ -181,7 +180,7 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
         raise UsageError("--resume needs --out DIR (the run directory to continue)")
     run_dir = None if out is None else _check_out(out, resume)
     scenario = load(scenario_arg)
-    sha = hashlib.sha256(scenario.text.encode("utf-8")).hexdigest()
+    sha = scenario_sha256(scenario)
 
     stored, finished = None, {}
     if resume:

@@ -33,7 +33,7 @@ from .rundir import safe_component
 
 __all__ = ["ESTIMATORS", "PILOT_FIRST_INDEX", "MIN_PILOT", "AIMED_PAIRS", "ALPHA0", "Aim", "default_pilot",
            "check_estimator_name", "check_estimator", "prepare_aims", "save_aims", "meta_value", "proposal_path",
-           "read_proposal"]
+           "read_proposal", "scenario_sha256"]
 
 ESTIMATORS = ("crude", "is")
 #: The pilot's first episode index: above every campaign index (``--episodes`` is at most 10**6).
@@ -109,15 +109,22 @@ class Aim:
         return hashlib.sha256(self.text.encode("utf-8")).hexdigest()
 
 
+def scenario_sha256(scenario):
+    """The sha256 of the scenario's text, as a campaign stores it (``scenario_sha256``)."""
+    return hashlib.sha256(scenario.text.encode("utf-8")).hexdigest()
+
+
 def proposal_path(run_dir, method):
     """``run_dir/proposal-<method>.json``."""
     return Path(run_dir) / f"proposal-{safe_component(method)}.json"
 
 
-def read_proposal(path, scenario, method, flag="--proposal"):
+def read_proposal(path, scenario, method, flag="--proposal", seed=None, episode=None):
     """The `Aim` saved at ``path`` (a ``proposal-<method>.json`` of an ``--estimator is`` run), checked
-    against ``method`` (the proposal was fitted on that method's pilot) and ``scenario``'s noise
-    layout; an unreadable, malformed or mismatched file is a `UsageError` naming ``flag``."""
+    against ``method`` (the proposal was fitted on that method's pilot), ``scenario`` (its text's
+    sha256, where the file records it, and its noise layout), the campaign's ``seed`` and an
+    ``episode`` index it drew (not a pilot's: those are crude); an unreadable, malformed or
+    mismatched file is a `UsageError` naming ``flag``."""
     try:
         aim = _aim_from_text(Path(path).read_text(encoding="utf-8"), new=False)
         fitted_for = aim.record["method"]
@@ -127,6 +134,17 @@ def read_proposal(path, scenario, method, flag="--proposal"):
         raise UsageError(f"{flag} {str(path)!r}: not a saved importance-sampling proposal ({exc})") from None
     if fitted_for != method:
         raise UsageError(f"{flag} {str(path)!r}: a proposal for {fitted_for}, not {method}")
+    fitted_on = aim.record.get("scenario_sha256")
+    if fitted_on is not None and fitted_on != scenario_sha256(scenario):
+        raise UsageError(f"{flag} {str(path)!r}: fitted on scenario {aim.record.get('scenario_name')!r} "
+                         f"(sha256 {fitted_on[:12]}...), not on this {scenario.name!r} (sha256 "
+                         f"{scenario_sha256(scenario)[:12]}...)")
+    pilot_seed = (aim.record.get("pilot") or {}).get("seed")
+    if seed is not None and pilot_seed is not None and int(pilot_seed) != int(seed):
+        raise UsageError(f"{flag} {str(path)!r}: the proposal of a campaign of --seed {pilot_seed}, not {seed}")
+    if episode is not None and episode >= PILOT_FIRST_INDEX:
+        raise UsageError(f"{flag}: episode {episode} is a pilot's (from {PILOT_FIRST_INDEX:,}), drawn crude; "
+                         "record it without --proposal")
     d = noise_dim(noise_layout(scenario))
     if aim.proposal.shifts.ndim != 2 or aim.proposal.shifts.shape[1] != d:
         raise UsageError(f"{flag} {str(path)!r}: its shifts are for {aim.proposal.shifts.shape[-1]} noise inputs, "
@@ -153,7 +171,8 @@ def _fit(scenario, method, seed, pilot):
     except ValueError as exc:
         raise UsageError(f"--pilot {pilot}: {exc}; use a larger --pilot") from None
     names = state_constraint_names(scenario)
-    rec = {"format": _FORMAT, "method": method, "alpha0": ALPHA0, "components": len(aimed),
+    rec = {"format": _FORMAT, "method": method, "scenario_name": scenario.name,
+           "scenario_sha256": scenario_sha256(scenario), "alpha0": ALPHA0, "components": len(aimed),
            "aimed": [[int(k), names[i], float(p)] for k, i, p in aimed], "left_out": left_out,
            "pilot": {"episodes": int(pilot), "first_index": PILOT_FIRST_INDEX, "failed": out["failed_episodes"],
                      "seed": int(seed)},
