@@ -129,13 +129,13 @@ def test_a_new_campaign_refuses_a_folder_holding_other_files(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- until settled, interrupted
-def _interrupting(after):
-    """`run_campaign` that raises Ctrl-C after ``after`` committed episodes of its first call."""
+def _interrupting(after, call=1):
+    """`run_campaign` that raises Ctrl-C after ``after`` committed episodes of its ``call``-th call."""
     calls = []
 
     def run(*args, **kw):
         calls.append(1)
-        if len(calls) == 1:
+        if len(calls) == call:
             def stop(method, index, n_done):
                 if n_done >= after:
                     raise KeyboardInterrupt
@@ -155,6 +155,7 @@ def test_a_resume_continues_the_until_settled_test_interrupted_in_its_first_batc
         run_until_settled(small_scenario, "cilqr", max_episodes=12, batch=4, jobs=1, seed=2, out=out, progress=False)
     hints = [line for line in capsys.readouterr().err.splitlines() if "resume with" in line]
     assert len(hints) == 1, hints  # before: two, the first of which resumed a fixed-n campaign
+    assert "; 2 episodes of this run committed, 2 in the store " in hints[0], hints
     assert stops_when_settled(out)  # the test's state is stored before its first episode
     monkeypatch.undo()
     rc, stdout, _ = run_cli(["validate", small_scenario, "--resume", "--out", out, "--jobs", "1", "--json"], capsys)
@@ -165,6 +166,25 @@ def test_a_resume_continues_the_until_settled_test_interrupted_in_its_first_batc
     assert resumed["stopping"]["rule"] == sequential.UNTIL_SETTLED
     rc, _, lines = run_cli(["validate", small_scenario, "--resume", "--out", out, "--episodes", "30"], capsys)
     assert rc == 2 and "--episodes: the run in" in lines[0] and "stops when its verdict is settled" in lines[0]
+
+
+@pytest.mark.slow
+def test_an_until_settled_run_counts_all_its_batches(small_scenario, tmp_path, capsys, monkeypatch):
+    """Interrupted in its third batch, an until-settled run said '1 episode of this run committed,
+    9/12 in the store' (its batch's count, and the batch's target as the total), and every batch of
+    one invocation was stored as a resume of its own."""
+    out = tmp_path / "run"
+    monkeypatch.setattr(sequential, "run_campaign", _interrupting(1, call=3))
+    with pytest.raises(KeyboardInterrupt):
+        run_until_settled(small_scenario, "cilqr", max_episodes=12, batch=4, jobs=1, seed=2, out=out, progress=False)
+    hints = [line for line in capsys.readouterr().err.splitlines() if "resume with" in line]
+    assert len(hints) == 1 and "; 9 episodes of this run committed, 9 in the store " in hints[0], hints
+    monkeypatch.undo()
+    with Store(out, readonly=True) as st:
+        assert st.run_meta()["resumes"] == []   # one invocation, three batches
+    run_until_settled(small_scenario, None, jobs=1, out=out, resume=True, progress=False)
+    with Store(out, readonly=True) as st:
+        assert len(st.run_meta()["resumes"]) == 1 and st.count() == 12
 
 
 def test_an_interrupt_before_the_campaign_says_so(monkeypatch, capsys):

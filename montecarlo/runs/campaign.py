@@ -226,7 +226,7 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
 
 def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None, out=None, resume=False, log=None,
                  backend="loky", scheduler=None, progress=True, on_episode=None, argv=None, on_workers_lost=None,
-                 announce=None, estimator=None, pilot=None, meta=None):
+                 announce=None, estimator=None, pilot=None, meta=None, batch_of=None):
     """Run (or resume) a campaign and return the ``--json`` dict (statistics from the store).
 
     ``methods``: list or comma-separated string (default all, or the stored ones on resume);
@@ -248,10 +248,14 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
     and says why in ``no_verdict``; every method has ``first_error`` (None without failures).
     ``meta``: the caller's entries of the run's metadata, written with the run's own before the first
     episode (the until-settled test's state, so that a resume interrupted in its first batch knows it).
+    ``batch_of``: for the batches of `run_until_settled`, ``{"episodes_run": n, "first": bool}``, the
+    episodes its invocation ran before this batch: a later batch adds no entry to the run's
+    ``resumes``, and the Ctrl-C message counts the invocation's episodes and the whole store.
     """
     t0 = time.perf_counter()
     plan = _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend, scheduler, on_workers_lost,
                  estimator, pilot)
+    plan["batch_of"] = batch_of
     announce = progress if announce is None else announce
     if announce and plan["jobs_note"]:
         print(plan["jobs_note"], file=sys.stderr)
@@ -296,8 +300,12 @@ def _write_meta(store, plan, scenario, argv, workers, backend, extra=None):
             "store_version": 1, "resumes": []})
         return
     methods = list(dict.fromkeys(list(stored.get("methods") or []) + plan["methods"]))
+    episodes = max(int(stored.get("episodes") or 0), plan["episodes"])
+    if plan["batch_of"] is not None and not plan["batch_of"]["first"]:   # the same invocation, its next batch
+        store.write_run({"methods": methods, "episodes": episodes})
+        return
     # the run keeps the recording policy it began with; a resume with another `--log` says so in its own entry
-    store.write_run({"methods": methods, "episodes": max(int(stored.get("episodes") or 0), plan["episodes"]),
+    store.write_run({"methods": methods, "episodes": episodes,
                      "resumes": list(stored.get("resumes") or []) + [{"time": now, "argv": list(argv),
                                                                       "package_version": package_version(),
                                                                       "log_policy": plan["policy"].spec,
@@ -395,8 +403,11 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
     committed = stored_now - stored_before
     if interrupted is not None or crashed is not None:
         what = "interrupted" if interrupted is not None else f"stopped: {type(crashed).__name__}: {crashed}"
-        msg = (f"campaign {what}; {counted(committed, 'episode')} of this run committed, {stored_now}/{n_total} in the "
-               f"store "
+        if plan["batch_of"] is None:
+            done, held = committed, f"{stored_now}/{n_total}"
+        else:   # an until-settled run: no fixed total
+            done, held = plan["batch_of"]["episodes_run"] + committed, f"{store.count()}"
+        msg = (f"campaign {what}; {counted(done, 'episode')} of this run committed, {held} in the store "
                f"{store.path}; resume with: {_resume_hint(scenario_arg, plan, backend, scheduler)}")
         if interrupted is not None:
             print(msg, file=sys.stderr)

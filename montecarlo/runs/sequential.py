@@ -121,7 +121,7 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
     methods = plan["methods"]
     for m in methods:
         _method_state(state, m)
-    last, n_run, is_resume = None, 0, resume
+    last, n_run, is_resume, first = None, 0, resume, True
     try:
         while True:
             open_ = [m for m in methods if _is_open(state["methods"][m], max_episodes)]
@@ -134,7 +134,9 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
                     last = run_campaign(scenario_arg, group, target, jobs, plan["seed"], run_dir, resume=is_resume,
                                         log=log, backend=backend, scheduler=scheduler,
                                         on_workers_lost=on_workers_lost, progress=progress,
-                                        announce=announce if n_run == 0 else False, argv=argv, meta={KEY: state})
+                                        announce=announce if n_run == 0 else False, argv=argv, meta={KEY: state},
+                                        batch_of={"episodes_run": n_run, "first": first})
+                    first = False
                     n_run += last["episodes_run"]
                     is_resume = True
                 with Store(run_dir) as st:
