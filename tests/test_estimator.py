@@ -334,3 +334,19 @@ def test_record_with_a_proposal_of_another_campaign_is_one_line_and_exit_2(gap_f
     good = {**rec, "scenario_name": sc.name, "scenario_sha256": scenario_sha256(sc)}
     path.write_text(json.dumps(good))
     assert read_proposal(path, sc, "cilqg", seed=0, episode=0).record == good   # the checks refused it, not the file
+
+
+def test_an_interrupted_pilot_says_that_nothing_was_stored(gap_file, tmp_path, monkeypatch, capsys):
+    """Ctrl-C in a pilot printed only 'cilqg: interrupted': no run folder, no resume command, and
+    nothing said that the pilot's episodes were lost."""
+    from montecarlo.runs import importance
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(importance, "_fit", interrupted)
+    out = tmp_path / "run"
+    rc = cli.main(["validate", gap_file, "--methods", "cilqg", "--estimator", "is", "--episodes", "4", "--jobs", "1",
+                   "--out", str(out)])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert rc == 130 and err[-1].startswith("campaign interrupted in the pilot of cilqg: this run stored nothing"), err
+    assert "cilqg: interrupted" not in err and not out.exists()

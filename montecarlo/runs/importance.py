@@ -203,7 +203,13 @@ def prepare_aims(spec, scenario, methods, seed, run_dir, stored, announce=True):
         if announce:
             print(f"validate {scenario.name}: pilot of {spec['pilot']} crude episodes of {m} to fit the "
                   "importance-sampling proposal", file=sys.stderr)
-        aims[m] = _fit(scenario, m, seed, spec["pilot"])
+        try:
+            aims[m] = _fit(scenario, m, seed, spec["pilot"])
+        except KeyboardInterrupt as exc:   # nothing is stored before every pilot has ended
+            print(f"campaign interrupted in the pilot of {m}: this run stored nothing (its episodes begin once its "
+                  "pilots have fitted their proposals); run the command again", file=sys.stderr)
+            exc.resume_hint_printed = True
+            raise
     return aims
 
 
