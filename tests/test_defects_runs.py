@@ -615,3 +615,20 @@ def test_run_dir_is_printed_first_and_absolute(scenario_file, tmp_path, monkeypa
     assert rc_res["run_dir"] == str(tmp_path / "rel" / "run")
     table = cli_validate.format_table(rc_res)
     assert table.splitlines()[-1].startswith(f"run dir: {tmp_path / 'rel' / 'run'}  (")
+
+
+def test_a_dask_scheduler_without_workers_says_it_has_none(scenario_file, tmp_path, capsys):
+    """A scheduler no worker has joined: the campaign said '1 dask worker' and then 'lost all workers'."""
+    import logging
+    from distributed import LocalCluster
+    out = tmp_path / "run"
+    with LocalCluster(n_workers=0, processes=True, host="127.0.0.1", dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster:
+        address = cluster.scheduler_address
+        with pytest.raises(CampaignAborted):
+            run_campaign(scenario_file, "gbsp", 2, None, 0, out, backend="dask", scheduler=address,
+                         on_workers_lost="stop:1", progress=False, announce=True)
+    err = capsys.readouterr().err
+    assert ", 0 dask workers; run dir" in err and "1 dask worker" not in err, err
+    assert f"Dask: no worker has joined: the scheduler {address} has none; stopping in 1 s" in err
+    assert "lost all workers" not in err

@@ -131,6 +131,7 @@ class _WorkerWatch:
         self.backend, self.mode, self.grace, self.say = backend, mode, grace, say
         self.next_check = 0.0
         self.lost_since = None
+        self.seen = bool(backend.count_workers())   # else the cluster has had no worker yet, not lost them
 
     def check(self):
         now = time.monotonic()
@@ -141,6 +142,7 @@ class _WorkerWatch:
         if n is None:  # the scheduler did not answer: the client's own timeouts will tell
             return
         if n > 0:
+            self.seen = True
             if self.lost_since is not None:
                 self.say(f"Dask: {counted(n, 'worker')} back on {self.backend.address}; continuing")
                 self.lost_since = None
@@ -149,7 +151,8 @@ class _WorkerWatch:
             self.lost_since = now
             then = ("waiting for one to join (--on-workers-lost wait)" if self.mode == "wait" else
                     f"stopping in {self.grace:g} s unless one joins (--on-workers-lost wait keeps waiting)")
-            self.say(f"Dask: lost all workers: the scheduler {self.backend.address} has none; {then}")
+            what = "lost all workers" if self.seen else "no worker has joined"
+            self.say(f"Dask: {what}: the scheduler {self.backend.address} has none; {then}")
         elif self.mode == "stop" and now - self.lost_since >= self.grace:
             raise WorkersLost(f"no Dask worker on {self.backend.address} for {self.grace:g} s")
 
@@ -201,7 +204,8 @@ class DaskBackend:
 
     @property
     def workers(self):
-        return max(1, self.count_workers() or 0)
+        """Worker threads now: 0 for a scheduler none has joined yet (or that does not answer)."""
+        return self.count_workers() or 0
 
     def iterate(self, tasks, on_workers_lost=("stop", WORKERS_LOST_GRACE_S), say=print):
         """Yield the tasks' outcomes as they complete; ``on_workers_lost``: a `parse_workers_lost`
