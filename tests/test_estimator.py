@@ -350,3 +350,10 @@ def test_an_interrupted_pilot_says_that_nothing_was_stored(gap_file, tmp_path, m
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert rc == 130 and err[-1].startswith("campaign interrupted in the pilot of cilqg: this run stored nothing"), err
     assert "cilqg: interrupted" not in err and not out.exists()
+    assert not any("ridge regression" in line for line in err)   # the default pilot is large enough
+    # a pilot no larger than the noise inputs is said to aim off target, before it runs
+    d = noise_dim(noise_layout(load(gap_file)))
+    rc = cli.main(["validate", gap_file, "--methods", "cilqg,cilqr", "--estimator", "is", "--pilot", str(d),
+                   "--episodes", "4", "--jobs", "1", "--out", str(out)])
+    err = [line for line in capsys.readouterr().err.splitlines() if "ridge regression" in line]
+    assert rc == 130 and len(err) == 1 and err[0].startswith(f"--pilot {d} is not more than the {d} noise inputs"), err

@@ -186,6 +186,11 @@ def prepare_aims(spec, scenario, methods, seed, run_dir, stored, announce=True):
     if spec["name"] != "is":
         return {}
     saved = _stored_spec(stored).get("proposals") or {}
+    d = noise_dim(noise_layout(scenario))
+    if announce and spec["pilot"] <= d and any(m not in saved for m in methods):
+        print(f"--pilot {spec['pilot']} is not more than the {d} noise inputs of an episode: the margins of the "
+              "later steps are fitted by ridge regression, which aims their shifts off target (default --pilot "
+              f"{default_pilot(scenario)})", file=sys.stderr)
     aims = {}
     for m in methods:
         path = proposal_path(run_dir, m)
