@@ -206,7 +206,7 @@ def test_log_policy_selection():
     assert p.spec == "sample:3" and parse_log_policy("violations", 5, 0).spec == "violations"
 
 
-def test_log_sample_records_the_chosen_episodes(reference, tmp_path):
+def test_log_sample_records_the_chosen_episodes(reference, tmp_path, capsys):
     pytest.importorskip("mcap")
     out = tmp_path / "run"
     res = run_campaign(reference_scenario(reference), "cilqg", 4, 1, 5, out, log="sample:2", progress=False)
@@ -222,8 +222,12 @@ def test_log_sample_records_the_chosen_episodes(reference, tmp_path):
     assert res["log_policy"] == "sample:2"
 
     # a resume with another policy records the new episodes under it, and the run keeps its own
-    res = run_campaign(reference_scenario(reference), "cilqg", 6, 1, 5, out, resume=True, log="none", progress=False)
+    capsys.readouterr()
+    res = run_campaign(reference_scenario(reference), "cilqg", 6, 1, 5, out, resume=True, log="none", progress=False,
+                       announce=True)
     assert res["log_policy"] == "none" and res["episodes_run"] == 2
+    assert ("--log none: for the 2 episodes this resume runs; the 4 stored episodes are not run again, and the run's "
+            "own policy stays sample:2") in capsys.readouterr().err   # said, not silently half-applied
     with Store(out) as st:
         meta = st.run_meta()
         assert {r["idx"] for r in st.episode_rows("cilqg") if r["mcap"] or r["rrd"]} == chosen

@@ -182,9 +182,16 @@ def test_an_until_settled_run_counts_all_its_batches(small_scenario, tmp_path, c
     monkeypatch.undo()
     with Store(out, readonly=True) as st:
         assert st.run_meta()["resumes"] == []   # one invocation, three batches
-    run_until_settled(small_scenario, None, jobs=1, out=out, resume=True, progress=False)
+    done = run_until_settled(small_scenario, None, jobs=1, out=out, resume=True, progress=False)
     with Store(out, readonly=True) as st:
         assert len(st.run_meta()["resumes"]) == 1 and st.count() == 12
+    # a budget below what the test has looked at is said, not silently accepted
+    capsys.readouterr()
+    again = run_until_settled(small_scenario, None, max_episodes=8, jobs=1, out=out, resume=True, progress=False,
+                              announce=True)
+    err = capsys.readouterr().err
+    assert "--max-episodes 8 is below the episodes the test has looked at (cilqr 12): none is removed" in err, err
+    assert again["episodes_run"] == 0 and again["methods"]["cilqr"]["verdict"] == done["methods"]["cilqr"]["verdict"]
 
 
 def test_an_interrupt_before_the_campaign_says_so(monkeypatch, capsys):

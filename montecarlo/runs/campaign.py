@@ -214,12 +214,17 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
     cores = usable_cores()
     wanted = jobs or cores
     jobs = max(1, min(wanted, cores, n_pending))
-    note = None
+    notes = []   # printed under the first line
     if jobs_arg is not None and jobs < jobs_arg and not scheduler:
         why = f"{counted(n_pending, 'episode')} to run" if n_pending <= cores else f"{cores} usable cores"
-        note = f"--jobs {jobs_arg} clamped to {jobs} ({why})"
+        notes.append(f"--jobs {jobs_arg} clamped to {jobs} ({why})")
+    n_finished = sum(len(v) for v in finished.values())
+    if stored is not None and log != stored.get("log_policy", "none") and n_finished:
+        notes.append(f"--log {log}: for the {counted(n_pending, 'episode')} this resume runs; the "
+                     f"{counted(n_finished, 'stored episode')} are not run again, and the run's own policy stays "
+                     f"{stored.get('log_policy', 'none')} (cilqg record re-runs one episode with its recordings)")
     return {"scenario": scenario, "sha": sha, "methods": methods, "episodes": episodes, "jobs": jobs,
-            "jobs_arg": jobs_arg, "jobs_note": note, "seed": seed, "run_dir": run_dir, "stored": stored,
+            "jobs_arg": jobs_arg, "notes": notes, "seed": seed, "run_dir": run_dir, "stored": stored,
             "policy": policy, "pending": pending, "workers_lost": workers_lost,
             "on_workers_lost_arg": on_workers_lost, "estimator": spec}
 
@@ -257,8 +262,8 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
                  estimator, pilot)
     plan["batch_of"] = batch_of
     announce = progress if announce is None else announce
-    if announce and plan["jobs_note"]:
-        print(plan["jobs_note"], file=sys.stderr)
+    for note in plan["notes"] if announce else ():
+        print(note, file=sys.stderr)
     every = list(dict.fromkeys(list((plan["stored"] or {}).get("methods") or []) + plan["methods"]))
     plan["aims"] = prepare_aims(plan["estimator"], plan["scenario"], every, plan["seed"], plan["run_dir"],
                                 plan["stored"], announce)   # an is campaign's proposals (its pilots run here)

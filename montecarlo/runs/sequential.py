@@ -121,6 +121,11 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
     methods = plan["methods"]
     for m in methods:
         _method_state(state, m)
+    looked = {m: state["methods"][m]["episodes"] for m in methods}
+    beyond = [f"{m} {n}" for m, n in looked.items() if n > max_episodes]
+    if beyond and (progress if announce is None else announce):
+        print(f"--max-episodes {max_episodes} is below the episodes the test has looked at ({', '.join(beyond)}): "
+              "none is removed, and their verdicts stay those of their last look", file=sys.stderr)
     last, n_run, is_resume, first = None, 0, resume, True
     try:
         while True:
