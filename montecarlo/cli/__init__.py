@@ -20,8 +20,8 @@ def _interrupted_while_loading(signum, frame):
 _LOADING = threading.current_thread() is threading.main_thread()  # only there can a handler be set
 if _LOADING and "__mp_main__" in sys.modules:
     # a campaign's worker process, started by multiprocessing, which runs the ``cilqg`` script again
-    # as its ``__mp_main__`` (runpy holds it in sys.modules meanwhile): a Ctrl-C reaches it with the campaign's process, which stops it (each
-    # had printed "cilqg: interrupted", or a KeyboardInterrupt traceback once loaded)
+    # as its ``__mp_main__`` (runpy holds it in sys.modules meanwhile): a Ctrl-C reaches it with the
+    # campaign's process, which stops it (each had printed "cilqg: interrupted", or a traceback)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _LOADING = False
 _previous_handler = signal.signal(signal.SIGINT, _interrupted_while_loading) if _LOADING else None

@@ -5,9 +5,9 @@ commits them.  Worker processes start with every thread pool pinned to one threa
 the parallelism is one episode per core.  Worker processes leave Ctrl-C, which reaches the whole
 process group, to the parent, which stops them: loky workers ignore it and watch the parent's pid
 (`montecarlo.runs.worker.start_worker`), exiting when it is gone; the workers of a local Dask
-cluster ignore it once they have started (`ignore_interrupts`) and exit by themselves.  A Dask campaign
-whose cluster has no worker left says so on the console and, as
-``--on-workers-lost`` tells (`parse_workers_lost`), waits for one or stops (`WorkersLost`).
+cluster ignore it once they have started (`ignore_interrupts`) and exit by themselves.  A Dask
+campaign whose cluster has no worker left says so on the console and, as ``--on-workers-lost``
+tells (`parse_workers_lost`), waits for one or stops (`WorkersLost`).
 """
 import contextlib
 import logging
@@ -25,8 +25,8 @@ from ..words import counted
 from .worker import ignore_interrupts, run_task, start_worker
 
 __all__ = ["BACKENDS", "MAX_BATCH", "THREAD_VARS", "WORKERS_LOST_GRACE_S", "batches", "batch_size",
-           "usable_cores", "iter_inprocess", "iter_loky", "DaskBackend", "start_dask", "WorkersLost", "parse_workers_lost",
-           "worker_env"]
+           "usable_cores", "iter_inprocess", "iter_loky", "DaskBackend", "start_dask", "WorkersLost",
+           "parse_workers_lost", "worker_env"]
 
 BACKENDS = ("loky", "dask")
 MAX_BATCH = 16

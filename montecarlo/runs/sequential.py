@@ -187,6 +187,7 @@ def _result(run_dir, scenario, state, methods, plan, last, n_run, elapsed, backe
         "seed": int(meta["seed"]), "episodes": max(state["methods"][m]["episodes"] for m in methods),
         "episodes_run": n_run, "elapsed_s": elapsed,
         "episodes_per_s": n_run / elapsed if n_run and elapsed > 0 else None,
-        "backend": last["backend"] if last else backend, "jobs": last["jobs"] if last else plan["jobs"], "log_policy": meta.get("log_policy"),
+        "backend": last["backend"] if last else backend, "jobs": last["jobs"] if last else plan["jobs"],
+        "log_policy": meta.get("log_policy"),
         "methods": out,
     }
