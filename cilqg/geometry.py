@@ -119,13 +119,16 @@ def polygon_area(poly):
 
 
 def is_convex_ccw(poly, tol=1e-12):
-    """True if ``poly`` is a strictly convex, counter-clockwise, non-degenerate polygon."""
+    """True if ``poly`` is a strictly convex, counter-clockwise, non-degenerate polygon: every turn a
+    left turn, and the turns adding up to one revolution (a star or a polygon listed twice turns
+    left at every vertex too, twice round)."""
     if poly.shape[0] < 3 or polygon_area(poly) <= tol:
         return False
     e1 = np.roll(poly, -1, axis=0) - poly
     e2 = np.roll(e1, -1, axis=0)
     cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    return bool(np.all(cross > tol))
+    turns = np.arctan2(cross, np.sum(e1 * e2, axis=1))   # exterior angle at each vertex
+    return bool(np.all(cross > tol)) and abs(float(turns.sum()) - 2.0 * np.pi) < 1e-6
 
 
 def confidence_radius2(p):

@@ -474,6 +474,11 @@ CASES = [
      "obstacles[0].vertices"),
     ("self-intersecting", [(VERTS0, "vertices = [[25.0, 2.2], [31.0, 6.0], [31.0, 2.2], [25.0, 7.0]]")],
      "obstacles[0].vertices"),
+    # every turn a left turn, but twice round: a pentagram, and a square listed twice
+    ("star", [(VERTS0, "vertices = [[28.0, 7.0], [26.8244, 3.382], [29.9021, 5.618], [26.0979, 5.618], "
+                       "[29.1756, 3.382]]")], "obstacles[0].vertices"),
+    ("square-twice", [(VERTS0, "vertices = [[25.0, 2.2], [31.0, 2.2], [31.0, 6.0], [25.0, 6.0], [25.0, 2.2], "
+                               "[31.0, 2.2], [31.0, 6.0], [25.0, 6.0]]")], "obstacles[0].vertices"),
     ("degenerate-collinear", [(VERTS0, "vertices = [[25.0, 2.2], [28.0, 2.2], [31.0, 2.2]]")],
      "obstacles[0].vertices"),
     ("degenerate-two-vertices", [(VERTS0, "vertices = [[25.0, 2.2], [31.0, 2.2]]")], "obstacles[0].vertices"),
