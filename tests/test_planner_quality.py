@@ -329,6 +329,20 @@ def test_bench_replans_reports_the_status_mix_next_to_the_cold_mean(tmp_path, ca
     assert "--replans" in capsys.readouterr().err
 
 
+def test_bench_replans_times_episodes_after_one_that_loads_the_loop(tmp_path, monkeypatch):
+    """The measured episodes come after a discarded one: with no kernel cache, the simulator's and
+    the EKF's compilation had made the first scenario's wall time per step 31 ms (1.3 ms loaded)."""
+    from conftest import SHORT_GAP
+    from montecarlo.reporting import timing
+    path = tmp_path / "short-gap.toml"
+    path.write_text(SHORT_GAP)
+    calls, real = [], timing.run_episode
+    monkeypatch.setattr(timing, "run_episode",
+                        lambda sc, m, i, seed, **kw: calls.append(i) or real(sc, m, i, seed, **kw))
+    row = timing.replans(load(str(path)), "cilqg", 2, cold_runs=1)
+    assert calls == [2, 0, 1] and row["episodes"] == 2
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("index", [116, 353, 420, 768, 1921])
 def test_closed_loop_cilqg_does_not_stop_in_the_gap(index):

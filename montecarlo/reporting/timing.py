@@ -82,6 +82,9 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
     warm_up(problem, method)
     first = solve(problem, method)  # and the warm path's kernels: their first call is not a replan's time
     solve(problem, method, warm_start=shift(first.controls), warm_states=shift_states(first.states, problem.dt))
+    # one discarded episode, after the measured ones' indices: the simulator's and the EKF's kernels load in
+    # it (with no cache, their compilation had made the first scenario's step 31 ms, 1.3 ms once loaded)
+    run_episode(scenario, method, episodes, seed, keep_plans=False)
     results = [run_episode(scenario, method, i, seed, keep_plans=False) for i in range(episodes)]
     steps = [s for r in results for s in r.steps]
     wall_ms, n_steps = 1e3 * sum(r.elapsed_s for r in results), max(len(steps), 1)
