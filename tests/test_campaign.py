@@ -287,8 +287,8 @@ def test_a_resume_asking_for_fewer_episodes_says_the_run_keeps_them_all(referenc
     captured = capsys.readouterr()
     head = captured.err.splitlines()
     assert "x 3 episodes, 0 to run (6 of them already stored)" in head[0]
-    assert head[1] == (f"--episodes 3 is below the {2 * EPISODES} episodes this run holds of cilqg, gbsp: none is "
-                       "removed, and the summary counts them all")
+    assert head[1] == (f"--episodes 3 is below what this run holds ({EPISODES} episodes of cilqg, {EPISODES} episodes "
+                       "of gbsp): none is removed, and the summary counts them all")   # it said their sum
     assert all(m["episodes"] == EPISODES for m in json.loads(captured.out)["methods"].values())
     assert rows(run) == rows(reference[0])
 

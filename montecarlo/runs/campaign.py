@@ -369,8 +369,10 @@ def _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, anno
               f"{n_pending} to run "
               f"({n_total - n_pending} of them already stored), {where}; run dir {run_dir}", file=sys.stderr)
         if stored_before > n_total - n_pending:   # a resume asking for fewer episodes than the run holds
-            print(f"--episodes {episodes} is below the {counted(stored_before, 'episode')} this run holds of "
-                  f"{', '.join(methods)}: none is removed, and the summary counts them all", file=sys.stderr)
+            held = {m: store.count([m]) for m in methods}
+            more = ", ".join(f"{counted(n, 'episode')} of {m}" for m, n in held.items() if n > episodes)
+            print(f"--episodes {episodes} is below what this run holds ({more}): none is removed, and the summary "
+                  "counts them all", file=sys.stderr)
     bar = Progress(n_total, n_total - n_pending, workers=1 if in_process else min(workers, len(tasks)),
                    enabled=progress and sys.stderr.isatty())
     n_done, interrupted, crashed, stream = 0, None, None, None
