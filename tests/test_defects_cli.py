@@ -18,6 +18,7 @@ from montecarlo.results.store import Store
 from montecarlo.runs import sequential
 from montecarlo.runs.campaign import run_campaign
 from montecarlo.runs.sequential import run_until_settled, stops_when_settled
+from montecarlo.words import signed
 from scenarios.loader import BUILTIN_DIR
 
 TWO_STATIC = (BUILTIN_DIR / "two-static.toml").read_text()
@@ -275,12 +276,17 @@ def test_a_finished_campaign_leaves_its_store_alone_in_its_folder(small_scenario
         assert sorted(p.name for p in out.iterdir()) == ["campaign.sqlite"]
 
 
-def test_plan_says_when_a_chance_constraint_does_not_hold_and_never_prints_minus_zero(capsys):
+def test_plan_says_when_a_chance_constraint_does_not_hold_and_keeps_a_tiny_margins_sign(capsys):
     rc, out, _ = run_cli(["plan", "two-static", "--method", "cilqr"], capsys)  # untightened: over the margin
     assert rc == 0 and "(> 0: a state chance constraint does not hold under the closed-loop belief)" in out
     assert "holds as planned" not in out
-    rc, out, _ = run_cli(["plan", "two-static", "--refine"], capsys)  # an active constraint: a margin of -1e-9
-    assert rc == 0 and "-0.0000" not in out and "chance_margin  +0.0000  (<= 0: every state" in out
+    # an active constraint: a margin of about -1e-9, which '-0.0000' and '+0.0000' both misread
+    rc, out, _ = run_cli(["plan", "two-static", "--refine", "--json"], capsys)
+    margin = json.loads(out)["chance_margin"]
+    rc, out, _ = run_cli(["plan", "two-static", "--refine"], capsys)
+    assert rc == 0 and "0.0000" not in out and f"chance_margin  {margin:+.1e}  (<= 0: every state" in out
+    assert -5e-5 < margin < 0
+    assert [signed(v) for v in (-5.6e-06, 0.0, 0.0123, None)] == ["-5.6e-06", "+0.0000", "+0.0123", "-"]
 
 
 @pytest.mark.slow

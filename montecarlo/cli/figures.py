@@ -6,6 +6,7 @@ from ..errors import UsageError
 from ..names import comma_names
 from ..reporting.figures import DEFAULT_OUT, FIGURES, write_figures
 from ..files import writable_folder
+from ..words import signed
 
 
 def add_figures_arguments(p):
@@ -36,8 +37,8 @@ def _table(results):
             if m not in per:
                 continue
             r = per[m]
-            lines.append(f"{sc_name:14s} {m:11s} {r['status']:15s} {r['solve_ms']:9.2f} {r['chance_margin']:+8.3f} "
-                         f"{r['control_margin']:+8.4f} {r['min_speed']:6.2f}")
+            lines.append(f"{sc_name:14s} {m:11s} {r['status']:15s} {r['solve_ms']:9.2f} {signed(r['chance_margin'], 3):>8s} "
+                         f"{signed(r['control_margin']):>8s} {r['min_speed']:6.2f}")
     return "\n".join(lines)
 
 

@@ -8,7 +8,7 @@ from scenarios.loader import builtin_names, load
 from ..names import method_names
 from ..reporting.planning import plan_summary, plot_plan
 from ..files import png_file
-from ..words import counted
+from ..words import counted, signed
 from .jsonout import json_text
 
 REFINE_HELP = "refine each plan on the belief-coupled problem (cilqg.refine, notes N31): a local optimum, slower"
@@ -54,11 +54,6 @@ def add_plan_arguments(p):
     p.add_argument("--refine", action="store_true", help=REFINE_HELP)
 
 
-def _margin(value):
-    """A margin to four decimals, ``+0.0000`` for one that rounds to zero (never ``-0.0000``)."""
-    return f"{value if abs(value) >= 5e-5 else 0.0:+.4f}"
-
-
 def _holds(margin, kind):
     """What a plan's largest margin of ``kind`` says: every such chance constraint holds (<= 0) or not."""
     return (f"<= 0: every {kind} chance constraint holds" if margin <= 0.0 else
@@ -89,10 +84,10 @@ def run_plan(args):
         print(f"  not refined (--refine): {plan.not_refined}")
     chance, control = out["chance_margin"], out["control_margin"]
     if np.isfinite(chance):
-        print(f"  chance_margin  {_margin(chance)}  ({_holds(chance, 'state')} under the closed-loop belief)")
+        print(f"  chance_margin  {signed(chance)}  ({_holds(chance, 'state')} under the closed-loop belief)")
     else:
         print("  chance_margin  -        (the scenario has no state chance constraint)")
-    print(f"  control_margin {_margin(control)}  ({_holds(control, 'control')})")
+    print(f"  control_margin {signed(control)}  ({_holds(control, 'control')})")
     print(f"  speed min/end  {v.min():.2f} / {v[-1]:.2f} m/s, final position "
           f"({out['states'][-1][0]:.1f}, {out['states'][-1][1]:.1f})")
     if args.plot is not None:
