@@ -359,14 +359,22 @@ def test_the_solve_times_say_how_many_workers_ran_at_once():
     assert _timed_with({"machine": {"cpu_count": 2}}).startswith("The store does not say how many workers")
 
 
-@pytest.mark.parametrize("plot", ["plot_violation", "plot_by_replan"])
-def test_the_per_step_legends_cover_no_data(campaign, tmp_path, monkeypatch, plot):
+@pytest.mark.parametrize("plot", ["plot_violation", "plot_by_replan", "plot_worst", "plot_solve", "plot_calibration"])
+def test_the_legends_cover_no_data(campaign, tmp_path, monkeypatch, plot):
     """Each panel's legend lies below its axes, inside the picture: drawn inside them, it covered
-    the interval bands and bounds, which reach the top wherever few episodes reach a step."""
+    the interval bands and bounds, which reach the top wherever few episodes reach a step, a worst
+    episode's curve where it crosses g = 0, the paper's line, the calibrated level."""
     from montecarlo.reporting import plots
     from montecarlo.reporting.data import load_campaign
+    from montecarlo.reporting.derived import calibration as calibrations
+    from montecarlo.reporting.derived import worst_episodes
     from montecarlo.reporting.style import pyplot
     _, _, meta, data = load_campaign(campaign)
+    p, dt = meta["p"], meta["dt"]
+    args = {"plot_violation": (data, p, dt), "plot_by_replan": (data, p, dt),
+            "plot_worst": (data, {md.name: worst_episodes(md) for md in data}, dt),
+            "plot_solve": (data, (5.56, 0.93)),
+            "plot_calibration": (data, {md.name: calibrations(md.a) for md in data}, dt, p)}[plot]
     seen = []
 
     def keep(fig, path, dpi):
@@ -380,5 +388,6 @@ def test_the_per_step_legends_cover_no_data(campaign, tmp_path, monkeypatch, plo
         return path
 
     monkeypatch.setattr(plots, "save_png", keep)
-    getattr(plots, plot)(data, meta["p"], meta["dt"], tmp_path / "plot.png")
-    assert len(seen) == len(data) and all(below and inside for below, inside in seen), seen
+    getattr(plots, plot)(*args, tmp_path / "plot.png")
+    panels = {"plot_solve": 1, "plot_calibration": 2}.get(plot, len(data))
+    assert len(seen) == panels and all(below and inside for below, inside in seen), seen

@@ -43,10 +43,12 @@ def _grid(plt, n, panel_w=6.0, panel_h=3.4, sharex=True, sharey=True):
     return fig, flat[:n]
 
 
-def _legend_below(ax, handles):
-    """The panel's legend under its x axis, in two columns: inside the axes it covered the data
-    (the interval bands and bounds reach the top wherever few episodes reach a step)."""
-    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, fontsize=7.5,
+def _legend_below(ax, handles=None, ncol=2):
+    """The panel's legend under its x axis (``handles``: default, the labelled artists): inside the
+    axes it covered the data (interval bands and bounds reach the top wherever few episodes reach a
+    step; a worst episode's curve crosses g = 0 wherever the legend sits)."""
+    handles = handles if handles is not None else ax.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=ncol, fontsize=7.5,
               frameon=False)
 
 
@@ -216,7 +218,7 @@ def plot_solve(data, paper, path):
     """Histogram of the solve times per replan (log scale), with the paper's Table I value if any."""
     plt = pyplot()
     with plt.rc_context(RC):
-        fig, ax = plt.subplots(figsize=(9.0, 4.2), layout="constrained")
+        fig, ax = plt.subplots(figsize=(9.0, 4.2 + 0.25 * (len(data) + 1)), layout="constrained")
         allv = np.concatenate([solve_values(md) for md in data] + [np.zeros(0)])
         allv = allv[allv > 0]
         cut_note = ""
@@ -237,7 +239,7 @@ def plot_solve(data, paper, path):
                     w = np.full(v.size, 1.0 / v.size)
                     ax.hist(v, bins=bins, weights=w, histtype="step", lw=1.8, color=md.color,
                             label=f"{md.label}: median {np.median(v):.2f} ms, p99 {np.percentile(v, 99):.2f} ms, "
-                                  f"max {v.max():.0f} ms")
+                                  f"max {v.max():.2f} ms")
             ax.set_xscale("log")
         if paper is not None:
             ax.axvline(paper[0], color="k", ls="--", lw=1.2,
@@ -245,7 +247,7 @@ def plot_solve(data, paper, path):
         ax.set_xlabel(f"solve time per replan [ms] (log scale{cut_note})")
         ax.set_ylabel("fraction of replans [-]")
         ax.set_title("Solve time of every closed-loop replan (warm-started)")
-        ax.legend(loc="upper right")
+        _legend_below(ax, ncol=1)
         return save_png(fig, path, DPI)
 
 
@@ -287,7 +289,7 @@ def plot_calibration(data, cals, dt, p, path):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     with plt.rc_context(RC):
-        fig, axes = plt.subplots(1, 2, figsize=(12.0, 4.6), layout="constrained")
+        fig, axes = plt.subplots(1, 2, figsize=(12.0, 5.6), layout="constrained")
         ax = axes[0]
         drawn = [md for md in data if cals[md.name]["n"] > 0]
         nmin = None
@@ -326,7 +328,7 @@ def plot_calibration(data, cals, dt, p, path):
         ax.set_xlabel("time t = k·dt [s]")
         ax.set_ylabel("mean of rᵀP⁻¹r over episodes [-]" + (" (log)" if log else ""))
         ax.set_title("Normalized squared residual per step (> 2: over-confident)")
-        ax.legend(handles=handles, loc="upper left")
+        _legend_below(ax, handles, ncol=1)
         ax.tick_params(labelbottom=True)
 
         # tail calibration: how often the truth falls outside the predicted q-ellipse
@@ -351,7 +353,7 @@ def plot_calibration(data, cals, dt, p, path):
         ax.set_xlabel("predicted probability outside the ellipse, 1 − q [-] (log)")
         ax.set_ylabel("observed fraction outside [-] (log)")
         ax.set_title("Tail: true position outside the predicted q-ellipse (shade: 95%)")
-        ax.legend(loc="upper left", fontsize=7.5)
+        _legend_below(ax, ncol=1)
         if not drawn:
             for a in axes:
                 a.text(0.5, 0.5, "no method predicts a position covariance", ha="center", va="center",
@@ -366,7 +368,7 @@ def plot_worst(data, worst, dt, path):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     with plt.rc_context(RC):
-        fig, axes = _grid(plt, len(data), sharey=False)
+        fig, axes = _grid(plt, len(data), panel_h=4.4, sharey=False)
         for md, ax in zip(data, axes):
             mg = md.margins
             per = (np.nanmax(np.where(np.isfinite(mg), mg, -np.inf), axis=2) if mg.shape[2]
@@ -403,7 +405,7 @@ def plot_worst(data, worst, dt, path):
             ax.set_title(f"{md.label}: the {len(worst[md.name])} episodes with the largest margin")
             ax.set_xlabel("time t = k·dt [s]")
             ax.set_ylabel("largest state margin g [m] (> 0 violated)")
-            ax.legend(handles=handles, loc="best", fontsize=7.5)
+            _legend_below(ax, handles)
         fig.suptitle("State-constraint margin of the worst episodes (true state, max over constraints; "
                      "y zoomed on g = 0)")
         return save_png(fig, path, DPI)
