@@ -117,7 +117,8 @@ def fan_figure(data, scenario, max_paths=MAX_FAN_PATHS, seed=0):
             if scenario is not None:
                 x0 = np.asarray(scenario.initial_mean[:2])
                 ax.plot(*x0, marker="o", color="k", ms=4, zorder=6)
-                handles.append(Line2D([], [], color="k", marker="o", ls="", ms=4, label="initial mean position"))
+                handles.append(Line2D([], [], color="k", marker="o", ls="", ms=4,
+                                      label="initial mean position (the paths start at step 1)"))
             ax.set_xlim(lo[0], hi[0])
             ax.set_ylim(lo[1], hi[1])
             if not stretched:
