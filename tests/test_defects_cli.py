@@ -243,7 +243,12 @@ def test_bench_names_a_users_scenario_by_its_file(tmp_path, capsys):
     mine, builtin = [line for line in out.splitlines() if line.split()[1:2] == ["cilqg"]]
     assert mine.startswith(str(path)) and not mine.rstrip().endswith("ms")  # no paper figure beside it
     assert builtin.startswith("two-static ") and builtin.rstrip().endswith("ms")
-    assert "1 cold solve each" in out
+    assert "1 cold solve each" in out and "solve time [ms]" in out   # the columns' unit
+    # --json carries the paper's figure too, for the built-in alone
+    rc, out, _ = run_cli(["bench", "--runs", "1", "--methods", "cilqg", "--scenarios", f"{path},two-static",
+                          "--json"], capsys)
+    rows = strict_loads(out)
+    assert [r["paper_ms"] for r in rows] == [None, {"mean": 5.56, "std": 0.93}]
 
 
 def test_a_refinement_that_cannot_be_made_says_why(capsys):

@@ -48,17 +48,21 @@ def run_bench(args):
     rows = [{**measure(sc, m), "scenario_arg": n} for n, sc in zip(names, scenarios) for m in methods]
     if args.replans:
         return _print_replans(rows, args.json)
+    for r in rows:   # the paper's Table I value [ms] beside CILQG's row of a built-in scenario, else None
+        paper = PAPER_TABLE_I.get(r["scenario"]) if r["method"] == "cilqg" and _builtin(r) else None
+        r["paper_ms"] = None if paper is None else {"mean": paper[0], "std": paper[1]}
     if args.json:
         print(json_text(rows, indent=1))
         return 0
     refined = ", each plan refined where it can be (--refine)" if args.refine else ""
     print(f"first call (kernel load/compile, excluded): {compile_s:.2f} s; {counted(runs, 'cold solve')} "
           f"each{refined}")
+    print(f"{'':27s} {'solve time [ms]':^30s}")
     print(f"{'scenario':15s} {'method':11s} {'mean':>7s} {'std':>6s} {'median':>7s} {'p95':>7s} "
           f"{'iters':>6s} {'outer':>5s}  status      paper C++ (mean/std)")
     for r in rows:
-        paper = PAPER_TABLE_I.get(r["scenario"]) if r["method"] == "cilqg" and _builtin(r) else None
-        ref = f"{paper[0]:.2f}/{paper[1]:.2f} ms" if paper else ""
+        paper = r["paper_ms"]
+        ref = f"{paper['mean']:.2f}/{paper['std']:.2f} ms" if paper else ""
         print(f"{_label(r):15s} {r['method']:11s} {r['mean_ms']:7.3f} {r['std_ms']:6.3f} {r['median_ms']:7.3f} "
               f"{r['p95_ms']:7.3f} {r['iterations']:6.1f} {r['outer_iterations']:5d}  {r['status']:11s} {ref}")
     for r in rows:
