@@ -26,7 +26,7 @@ def area(bounds):
 
 
 def test_focus_bounds_frame_the_vehicle_and_the_constraint(written, scenario, episode):
-    from montecarlo.recording.focus import focus_bounds
+    from montecarlo.recording.focus import _strips_at, focus_bounds
 
     rrd = written[1]["rrd"]
     s = episode.steps[STEP]
@@ -40,8 +40,17 @@ def test_focus_bounds_frame_the_vehicle_and_the_constraint(written, scenario, ep
     other = scenario.obstacles[1]
     b = focus_bounds(rrd, STEP, "obstacle0")
     assert not inside(geometry.grown_polygon(other.vertices, other.margin), b)
+    # a moving obstacle's constraint: its footprint and its margin about its true centre (the prediction
+    # ran far ahead and squeezed the moment into a corner of the picture)
     moving = focus_bounds(rrd, STEP, "moving0")
-    assert inside(ego, moving) and inside(s.obstacle_true[0], moving) and inside(s.obstacle_mean[0], moving)
+    ob = scenario.moving_obstacles[0]
+    c = np.asarray(s.obstacle_true[0], float)[:2]
+    angles = np.linspace(0, 2 * np.pi, 16)
+    circle = c + ob.margin * np.stack([np.cos(angles), np.sin(angles)], 1)
+    assert inside(ego, moving) and inside(circle, moving)
+    # the recording draws that margin: a circle of radius `margin` about the true centre, at every step
+    (drawn,) = _strips_at(rrd, {"/world/moving/0/margin"}, STEP)["/world/moving/0/margin"]
+    assert np.allclose(np.linalg.norm(np.asarray(drawn) - c, axis=1), ob.margin, atol=1e-4)
     alone = focus_bounds(rrd, STEP, "speed")
     assert inside(ego, alone) and area(alone) < area(b)
     with pytest.raises(LookupError):

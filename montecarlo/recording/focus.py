@@ -57,7 +57,8 @@ def _strips_at(rrd_path, entities, step):
 def focus_bounds(rrd_path, step, constraint=None):
     """Visual bounds ``(x_range, y_range)`` framing, at ``step`` of the recording, the true ego
     footprint and the geometry of ``constraint``: ``"obstacle<i>"`` that obstacle's safety margin,
-    ``"moving<j>"`` that obstacle's footprint and predicted path at the step; any other name (the
+    ``"moving<j>"`` that obstacle's footprint and safety margin at the step (its predicted path in a
+    recording made before the margin was drawn); any other name (the
     speed bound, a control bound) or None: the ego alone.  Padded by a vehicle length (at least).
     Raises ``LookupError`` when the recording holds no ego pose up to ``step``."""
     name = constraint or ""
@@ -66,7 +67,8 @@ def focus_bounds(rrd_path, step, constraint=None):
     if m and m.group(1) == "obstacle":
         wanted.add("/world/obstacles/margins")
     elif m:
-        wanted |= {f"/world/moving/{m.group(2)}", f"/world/moving/{m.group(2)}/prediction"}
+        base = f"/world/moving/{m.group(2)}"
+        wanted |= {base, f"{base}/margin", f"{base}/prediction"}
     found = _strips_at(rrd_path, wanted, int(step))
     ego = found.get("/world/ego/true")
     if not ego:
@@ -77,7 +79,8 @@ def focus_bounds(rrd_path, step, constraint=None):
         if int(m.group(2)) < len(margins):
             pts.append(margins[int(m.group(2))])
     elif m:
-        pts += found.get(f"/world/moving/{m.group(2)}", []) + found.get(f"/world/moving/{m.group(2)}/prediction", [])
+        base = f"/world/moving/{m.group(2)}"
+        pts += found.get(base, []) + (found.get(f"{base}/margin") or found.get(f"{base}/prediction", []))
     box = ego[0]
     length = float(np.max(np.linalg.norm(np.diff(box, axis=0), axis=1))) if len(box) > 1 else 1.0
     return padded_bounds(pts, max(length, 1.0), 0.1)

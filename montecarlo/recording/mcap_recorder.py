@@ -174,6 +174,7 @@ class McapRecorder(RecorderBase):
             if m["footprint"] is not None:
                 lines.append(e.line(m["footprint"], MOVING_RGB, 0.08, loop=True, z=0.02))
                 tris.append(e.fill(m["footprint"], MOVING_RGB, a=0.6, z=0.01))
+                lines.append(e.line(m["margin"], MARGIN_RGB, 0.05, z=0.02))
             if m["mean"] is not None:
                 lines.append(e.line(m["mean"], MOVING_PRED_RGB, 0.05, z=0.03))
                 lines += e.lines(m["ellipses"], MOVING_PRED_RGB, 0.03, z=0.03)

@@ -124,6 +124,7 @@ class RerunRecorder(RecorderBase):
             base = f"world/moving/{j}"
             if m["footprint"] is not None:
                 rec.log(base, self._strips([closed(m["footprint"])], MOVING_RGB, 0.08, 28.0))
+                rec.log(f"{base}/margin", self._strips([m["margin"]], MARGIN_RGB, 0.05, 27.0))
             if m["mean"] is not None:
                 rec.log(f"{base}/prediction", self._strips([m["mean"]], MOVING_PRED_RGB, 0.04, 21.0))
                 rec.log(f"{base}/ellipses", self._strips(m["ellipses"], MOVING_PRED_RGB, 0.03, 21.0))
@@ -284,6 +285,7 @@ class RerunRecorder(RecorderBase):
             ms = [f["moving"][j] for f in frames]
             rows = [i for i, m in enumerate(ms) if m["footprint"] is not None]
             self._send_groups(base, rows, [[closed(ms[i]["footprint"])] for i in rows], MOVING_RGB, 0.08, 28.0)
+            self._send_groups(f"{base}/margin", rows, [[ms[i]["margin"]] for i in rows], MARGIN_RGB, 0.05, 27.0)
             rows = [i for i, m in enumerate(ms) if m["mean"] is not None]
             self._send_groups(f"{base}/prediction", rows, [[ms[i]["mean"]] for i in rows], MOVING_PRED_RGB,
                               0.04, 21.0)

@@ -4,7 +4,9 @@ Conventions (both formats): frame ``world``; static obstacles dark red with thei
 (the polygon's Minkowski sum with a disc of radius ``margin``) light red; the ego footprint at the
 true pose (blue, magenta at a collision), the estimated footprint with the p-confidence ellipse of
 the position marginal (Mahalanobis radius^2 ``-2 ln(1 - p)``), the plan with predicted ellipses
-every few knots, moving obstacles' true footprints and predicted means with ellipses.
+every few knots, moving obstacles' true footprints with their safety margin (the circle of radius
+``margin`` about the true centre, which the ego's position must stay out of) and predicted means
+with ellipses.
 
 `scene_bounds` frames a whole episode (the recordings' default view).
 """
@@ -33,6 +35,11 @@ COLLISION_RGB = (255, 0, 255)
 STATE_MARGIN_RGBS = ((160, 90, 250), (0, 200, 210), (235, 225, 40), (170, 240, 40), (90, 200, 255), (255, 110, 180))
 CONTROL_MARGIN_RGBS = ((150, 150, 190), (110, 110, 150), (175, 175, 235), (90, 90, 125))
 
+
+
+#: A closed unit circle (64 segments): a moving obstacle's margin, scaled and moved.
+_UNIT_CIRCLE = np.stack([np.cos(np.linspace(0.0, 2.0 * np.pi, 65)), np.sin(np.linspace(0.0, 2.0 * np.pi, 65))],
+                        axis=1)
 
 
 def hatch_polygon(vertices, spacing):
@@ -150,12 +157,13 @@ class Scene:
         for j, ob in enumerate(sc.moving_obstacles):
             headings = None
             for i, s in enumerate(steps):
-                m = {"footprint": None, "mean": None, "ellipses": (0, 0)}
+                m = {"footprint": None, "margin": None, "mean": None, "ellipses": (0, 0)}
                 if s.obstacle_true is not None and j < len(s.obstacle_true):
                     if headings is None:
                         headings = np.asarray(ob.nominal(times)[1], float).reshape(-1)
                     c = np.asarray(s.obstacle_true[j], float)
                     m["footprint"] = oriented_boxes(c[0], c[1], headings[i], ob.length, ob.width)[0]
+                    m["margin"] = c[:2] + ob.margin * _UNIT_CIRCLE
                 if s.obstacle_mean is not None and j < len(s.obstacle_mean):
                     mean = np.asarray(s.obstacle_mean[j], float)
                     m["mean"] = mean
