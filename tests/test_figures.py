@@ -70,6 +70,21 @@ def test_plot_plan_writes_a_png(tmp_path):
     assert leftovers(tmp_path) == []
 
 
+def test_the_plan_plot_says_when_a_plan_stops_before_an_obstacle(solved_builtins):
+    """Open CILQG's two-static plan stops before the gap: its legend entry said only '(converged)'."""
+    s = solved_builtins["two-static"]
+    plt = style.pyplot()
+    fig = plan_figure(s.scenario, s.problem, {m: s.plans[m] for m in ("cilqg", "open-cilqg")})
+    try:
+        labels = [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+        labels += [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+    finally:
+        plt.close(fig)
+    blocked = s.plans["open-cilqg"].blocked_by
+    assert blocked and any(f"(converged; stops before {blocked})" in t for t in labels), labels
+    assert any(t.endswith("(converged)") for t in labels)   # CILQG passes
+
+
 def test_plot_plan_static_scenario_and_own_covariance(tmp_path):
     sc = load(builtin_names()[0])
     problem = sc.problem()

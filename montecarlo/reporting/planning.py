@@ -71,7 +71,8 @@ def plan_figure(scenario, problem, plans, stride=None, covariance="closed"):
         for m, plan in plans.items():
             cov = plan.cov if covariance == "own" else closed_loop_covariance(problem, plan.states, plan.controls)
             pts.append(draw_plan(ax, m, plan.states, cov, steps, r2, legend,
-                                 label=f"{method_label(m)} ({plan.status})"))
+                                 label=f"{method_label(m)} ({plan.status}"
+                                       + (f"; stops before {plan.blocked_by})" if plan.blocked else ")")))
         if problem.mov_mean.shape[0]:
             marks = [k for k in range(0, N + 1, 10)]
             pts.append(draw_moving(ax, problem, steps, r2, legend, margin_steps=marks, marks=marks))
