@@ -37,8 +37,8 @@ def _table(results):
             if m not in per:
                 continue
             r = per[m]
-            lines.append(f"{sc_name:14s} {m:11s} {r['status']:15s} {r['solve_ms']:9.2f} {signed(r['chance_margin'], 3):>8s} "
-                         f"{signed(r['control_margin']):>8s} {r['min_speed']:6.2f}")
+            lines.append(f"{sc_name:14s} {m:11s} {r['status']:15s} {r['solve_ms']:9.2f} "
+                         f"{signed(r['chance_margin'], 3):>8s} {signed(r['control_margin']):>8s} {r['min_speed']:6.2f}")
     return "\n".join(lines)
 
 

@@ -225,7 +225,8 @@ def nothing_measured(summary):
     failed = sum(s["failed_episodes"] for s in methods.values())
     first = next(((m, s["first_error"]) for m, s in methods.items() if s["first_error"]), None)
     tail = f"; first error ({first[0]}): {first[1]}" if first else ""
-    return f"no episode could be measured, no verdict: all {counted(failed, 'episode')} of {', '.join(methods)} failed{tail}"
+    return (f"no episode could be measured, no verdict: all {counted(failed, 'episode')} of {', '.join(methods)} "
+            f"failed{tail}")
 
 
 def add_validate_arguments(p):

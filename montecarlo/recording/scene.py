@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from cilqg.geometry import confidence_radius2, ellipse_boundaries, grown_polygon, oriented_boxes
+from cilqg.geometry import confidence_radius2, ellipse_boundaries, ellipse_points, grown_polygon, oriented_boxes
 
 # colours (RGB 0..255); the obstacle colours are looked for by the screenshot test
 OBSTACLE_RGB = (170, 30, 30)
@@ -34,12 +34,7 @@ COLLISION_RGB = (255, 0, 255)
 #: them, nor their blends with the dark background, is a colour of the scene (`scene_share` counts those).
 STATE_MARGIN_RGBS = ((160, 90, 250), (0, 200, 210), (235, 225, 40), (170, 240, 40), (90, 200, 255), (255, 110, 180))
 CONTROL_MARGIN_RGBS = ((150, 150, 190), (110, 110, 150), (175, 175, 235), (90, 90, 125))
-
-
-
-#: A closed unit circle (64 segments): a moving obstacle's margin, scaled and moved.
-_UNIT_CIRCLE = np.stack([np.cos(np.linspace(0.0, 2.0 * np.pi, 65)), np.sin(np.linspace(0.0, 2.0 * np.pi, 65))],
-                        axis=1)
+_EYE2 = np.eye(2)   # a circle's covariance, for `ellipse_points`
 
 
 def hatch_polygon(vertices, spacing):
@@ -163,7 +158,7 @@ class Scene:
                         headings = np.asarray(ob.nominal(times)[1], float).reshape(-1)
                     c = np.asarray(s.obstacle_true[j], float)
                     m["footprint"] = oriented_boxes(c[0], c[1], headings[i], ob.length, ob.width)[0]
-                    m["margin"] = c[:2] + ob.margin * _UNIT_CIRCLE
+                    m["margin"] = ellipse_points(c[:2], _EYE2, ob.margin ** 2, 64)   # the circle |x - c| = margin
                 if s.obstacle_mean is not None and j < len(s.obstacle_mean):
                     mean = np.asarray(s.obstacle_mean[j], float)
                     m["mean"] = mean

@@ -109,15 +109,15 @@ def _method_data(st, m, meta):
     state = sequential_state(meta)
     ms = (state or {}).get("methods", {}).get(m)
     if is_weighted(meta):
-        return MethodData(m, a, method_weighted_summary(st, m, meta, p=p, state_names=constraint_names(meta, C)),
-                          rows)
+        return MethodData(m, a, method_weighted_summary(st, m, meta, p=p, state_names=constraint_names(meta, C),
+                                                        arrays=a), rows)
     if not ms or not ms.get("history"):
         names = meta.get("state_names")
         s = summarize(**{key: a[key] for key in SUMMARIZE_KEYS}, p=p,
                       state_names=names if names is not None and len(names) == C else None)
         return MethodData(m, a, mark_fixed_n(label_crude(s)), rows)
     n = int(ms["episodes"])
-    s = sequential_summary(st, m, state, p, constraint_names(meta, C))
+    s = sequential_summary(st, m, state, p, constraint_names(meta, C), arrays=a)
     keep = np.asarray(a["index"]) < n
     a = {key: v[keep] for key, v in a.items()}
     return MethodData(m, a, s, [r for r in rows if int(r["idx"]) < n], seq=ms, unlooked=int((~keep).sum()))

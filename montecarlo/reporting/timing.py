@@ -9,7 +9,7 @@ barrier schedule, convergence tests, copies.
 """
 import numpy as np
 
-from cilqg.problem import shift, shift_states, solve
+from cilqg.problem import solve
 from cilqg.timing import PHASE_NAMES
 
 from ..loop.episode import run_episode
@@ -79,9 +79,7 @@ def replans(scenario, method, episodes, seed=0, cold_runs=20):
     closed-loop step, of which ``outside_solver_ms`` is spent outside the solve (building the
     problem, the simulator, filterpy's EKF, the records), and ``episode_s``, the mean episode."""
     problem = scenario.problem()
-    warm_up(problem, method)
-    first = solve(problem, method)  # and the warm path's kernels: their first call is not a replan's time
-    solve(problem, method, warm_start=shift(first.controls), warm_states=shift_states(first.states, problem.dt))
+    warm_up(problem, method)   # a cold solve and a warm replan: their kernels' first call is not a replan's time
     # one discarded episode, after the measured ones' indices: the simulator's and the EKF's kernels load in
     # it (with no cache, their compilation had made the first scenario's step 31 ms, 1.3 ms once loaded)
     run_episode(scenario, method, episodes, seed, keep_plans=False)

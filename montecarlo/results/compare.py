@@ -1,7 +1,8 @@
 """Methods side by side, from one or more run directories: the numbers a sign-off compares.
 
-Per (run directory, scenario, method) row (``run``: the directory as given), from the store alone (the scenario is rebuilt from its stored text), in
-the summary ``cilqg validate`` prints (`weighted.run_summary`):
+Per (run directory, scenario, method) row (``run``: the directory as given), from the store alone
+(the scenario is rebuilt from its stored text), in the summary ``cilqg validate`` prints
+(`weighted.run_summary`):
 
 * ``episodes`` (measured) and ``failed_episodes`` (recorded with status error, left out of every
   number), as in ``cilqg validate --json``; the table's ``episodes`` is their sum, as validate's is;
@@ -101,7 +102,7 @@ def _unmet_share(by):
 
 def _row(store, method, scenario, meta):
     a = store.arrays(method)
-    s = run_summary(store, method, meta, scenario)
+    s = run_summary(store, method, meta, scenario, arrays=a)
     ok = a["episodes_ok"]
     states, valid = a["true_state"][ok], a["valid"][ok]
     vd = s["verdict_detail"]
@@ -166,7 +167,8 @@ def format_comparison(rows):
     """A Markdown table of `compare_runs` rows, and under it which rows are importance-sampled; rows of
     several run directories begin with their ``run`` (the directory as given)."""
     several = len({r["run"] for r in rows}) > 1
-    head = (("| run " if several else "") + "| scenario | method | episodes | failed | worst pair | rate [L, U] (family-wise) | verdict (pairs left out) "
+    head = (("| run " if several else "") + "| scenario | method | episodes | failed | worst pair "
+            "| rate [L, U] (family-wise) | verdict (pairs left out) "
             "| episode violation | infeasible / recovered / max-iter replans | violations after those unmet "
             "| passed obstacles "
             "| time to stop (median) | progress speed | tracking cost | solve ms mean / p95 (workers at once) |")
@@ -178,7 +180,8 @@ def format_comparison(rows):
         band += " (weighted)" if r["estimator"] == "is" else ""
         t = r["time_to_stop_median_s"]
         lines.append(" | ".join([
-            *([f"| {r['run']}", r["scenario"]] if several else [f"| {r['scenario']}"]), r["method"], str(r["episodes"] + r["failed_episodes"]), str(r["failed_episodes"]),
+            *([f"| {r['run']}", r["scenario"]] if several else [f"| {r['scenario']}"]), r["method"],
+            str(r["episodes"] + r["failed_episodes"]), str(r["failed_episodes"]),
             worst, band,
             _verdict(r), _pct(r["episode_violation"], 1),
             f"{_pct(r['infeasible_replans'], 1)} / {_pct(r['recovered_replans'], 1)} / "

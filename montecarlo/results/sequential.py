@@ -275,12 +275,12 @@ def sequential_verdict(counts, trials, episodes, theta0, pairs, alpha=DEFAULT_AL
     return out
 
 
-def prefix_summary(store, method, n, p, state_names, pairs, alpha=DEFAULT_ALPHA, max_episodes=None):
+def prefix_summary(store, method, n, p, state_names, pairs, alpha=DEFAULT_ALPHA, max_episodes=None, arrays=None):
     """``method``'s summary (`montecarlo.results.stats.summarize`) over its episodes ``0 .. n-1``
     (which must all be in ``store``), with the verdict replaced by `sequential_verdict` (its worst
     pair named ``[k, name]``).  Later episodes in the store are ignored: the test sees episodes in
-    index order only."""
-    a = store.arrays(method)
+    index order only.  ``arrays``: the method's `Store.arrays`, when the caller has read them."""
+    a = store.arrays(method) if arrays is None else arrays
     sel = a["index"] < n
     if int(sel.sum()) != n:
         raise ValueError(f"{method}: episodes 0..{n - 1} are not all in the store ({int(sel.sum())} of {n})")
@@ -294,13 +294,13 @@ def prefix_summary(store, method, n, p, state_names, pairs, alpha=DEFAULT_ALPHA,
     return summary
 
 
-def sequential_summary(store, method, state, p, state_names):
+def sequential_summary(store, method, state, p, state_names, arrays=None):
     """What a sequential campaign reports for ``method``: `prefix_summary` over the episodes its test
     looked at (``state``: the stored `STATE_KEY` entry), with ``stopping = {rule: "until-settled",
-    decided_at_episode}``."""
+    decided_at_episode}``; ``arrays`` as for `prefix_summary`."""
     ms = state["methods"][method]
     s = prefix_summary(store, method, int(ms["episodes"]), p, state_names, state["pairs"], state["alpha"],
-                       state.get("max_episodes"))
+                       state.get("max_episodes"), arrays)
     s["stopping"] = {"rule": UNTIL_SETTLED, "decided_at_episode": ms["decided_at_episode"]}
     return s
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from .rare import INSUFFICIENT, MAX_RELATIVE_SE, MIN_FAILURE_ESS, is_estimate
 from .sequential import STATE_KEY, sequential_summary
-from .stats import (NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, method_summary, progress_summary, rate_intervals, sidak,
+from .stats import (NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, arrays_summary, progress_summary, rate_intervals, sidak,
                     summarize)
 from ..words import counted
 
@@ -64,28 +64,32 @@ def is_weighted(meta):
     return ((meta or {}).get("estimator") or {}).get("name") == "is"
 
 
-def method_weighted_summary(store, method, meta, p=None, state_names=None, confidence=0.95):
+def method_weighted_summary(store, method, meta, p=None, state_names=None, confidence=0.95, arrays=None):
     """`weighted_summary` of ``method``'s episodes in ``store`` (``meta``: the run's metadata, whose
-    ``estimator.proposals`` describe each method's proposal; ``p``/``state_names`` default to it)."""
-    return weighted_summary(store.arrays(method), store.weights(method), float(meta["p"] if p is None else p),
+    ``estimator.proposals`` describe each method's proposal; ``p``/``state_names`` default to it;
+    ``arrays``: the method's `Store.arrays`, when the caller has read them)."""
+    return weighted_summary(store.arrays(method) if arrays is None else arrays, store.weights(method),
+                            float(meta["p"] if p is None else p),
                             meta["state_names"] if state_names is None else state_names,
                             meta["estimator"]["proposals"][method], confidence)
 
 
-def run_summary(store, method, meta, scenario):
+def run_summary(store, method, meta, scenario, arrays=None):
     """The summary of ``method`` in a run's ``store`` that ``cilqg validate`` prints (and ``cilqg
     compare`` shows): `method_weighted_summary` for an importance-sampled run, the until-settled
     test's `sequential_summary` (over the episodes it looked at) for a run that stops when settled,
-    else the crude `method_summary` with the ``scenario``'s progress (``meta``: the run's metadata)."""
+    else the crude `arrays_summary` with the ``scenario``'s progress (``meta``: the run's metadata;
+    ``arrays``: the method's `Store.arrays`, read here once if not given)."""
     state = meta.get(STATE_KEY)
+    a = store.arrays(method) if arrays is None else arrays
     if is_weighted(meta):
-        s, looked = method_weighted_summary(store, method, meta, p=scenario.p), None
+        s, looked = method_weighted_summary(store, method, meta, p=scenario.p, arrays=a), None
     elif isinstance(state, dict) and method in (state.get("methods") or {}):
-        s = sequential_summary(store, method, state, scenario.p, meta["state_names"])
+        s = sequential_summary(store, method, state, scenario.p, meta["state_names"], arrays=a)
         looked = int(state["methods"][method]["episodes"])
     else:
-        return method_summary(store, method, p=scenario.p, state_names=meta["state_names"], scenario=scenario)
-    a = store.arrays(method)  # the progress of the episodes as drawn (those the test looked at)
+        return arrays_summary(a, p=scenario.p, state_names=meta["state_names"], scenario=scenario)
+    # the progress of the episodes as drawn (those the test looked at)
     sel = np.ones(len(a["index"]), bool) if looked is None else np.asarray(a["index"]) < looked
     s["progress"] = progress_summary(a["episodes_ok"][sel], a["valid"][sel], scenario.episode_steps, scenario.dt)
     return s
@@ -115,7 +119,8 @@ def weighted_summary(arrays, weights, p, state_names, proposal, confidence=0.95)
                                                                       "pilot")}}
     s["stopping"] = {"rule": "fixed-n", "decided_at_episode": None}
     if E < 2 or C == 0:
-        s.update(verdict=None, no_verdict=NO_STATE_CONSTRAINTS if C == 0 else f"{counted(E, 'measured episode')}: {INSUFFICIENT}")
+        s.update(verdict=None, no_verdict=(NO_STATE_CONSTRAINTS if C == 0 else
+                                           f"{counted(E, 'measured episode')}: {INSUFFICIENT}"))
         s["verdict_detail"].update(verdict=None, interval=ASYMPTOTIC)
         return s
 

@@ -66,7 +66,7 @@ from ..names import method_names, state_constraint_names
 from ..recording.catalog import remove_unstored_recordings
 from ..records import EPISODE_OK
 from ..results.store import Store, has_store, store_path
-from ..results.weighted import is_weighted, run_summary
+from ..results.weighted import run_summary
 from ..warmup import warm_up
 from ..words import counted
 from .backends import (BACKENDS, batch_size, batches, iter_inprocess, iter_loky, parse_workers_lost, start_dask,
@@ -268,12 +268,12 @@ def run_campaign(scenario_arg, methods=None, episodes=None, jobs=None, seed=None
     plan["aims"] = prepare_aims(plan["estimator"], plan["scenario"], every, plan["seed"], plan["run_dir"],
                                 plan["stored"], announce)   # an is campaign's proposals (its pilots run here)
     dask = start_dask(scheduler, plan["jobs"]) if backend == "dask" else None  # connect before writing anything
-    if plan["stored"] is not None:
-        remove_unstored_recordings(plan["run_dir"])   # left by a run that was killed before its commits
     try:
         with contextlib.ExitStack() as closing:   # the store, then the Dask client (and its local cluster)
             if dask is not None:
                 closing.callback(dask.close)
+            if plan["stored"] is not None:
+                remove_unstored_recordings(plan["run_dir"])   # left by a run that was killed before its commits
             store = closing.enter_context(Store(plan["run_dir"]) if plan["stored"] is not None
                                           else create_store(plan["run_dir"]))
             return _execute(store, scenario_arg, plan, backend, scheduler, dask, progress, announce, on_episode,
@@ -321,7 +321,6 @@ def _method_result(store, method, scenario, meta):
     """`run_summary` of ``method`` (weighted for an ``--estimator is`` run) plus ``first_error`` (the
     error line of its first failed episode, or None); a method without a single measured episode has
     no verdict (None) and ``no_verdict`` says why."""
-    weighted = is_weighted(meta)
     s = run_summary(store, method, meta, scenario)
     first = store.failures(method, limit=1)
     s["first_error"] = first[0][2] if first else None

@@ -134,11 +134,10 @@ def read_proposal(path, scenario, method, flag="--proposal", seed=None, episode=
         raise UsageError(f"{flag} {str(path)!r}: not a saved importance-sampling proposal ({exc})") from None
     if fitted_for != method:
         raise UsageError(f"{flag} {str(path)!r}: a proposal for {fitted_for}, not {method}")
-    fitted_on = aim.record.get("scenario_sha256")
-    if fitted_on is not None and fitted_on != scenario_sha256(scenario):
+    fitted_on, sha = aim.record.get("scenario_sha256"), scenario_sha256(scenario)
+    if fitted_on is not None and fitted_on != sha:
         raise UsageError(f"{flag} {str(path)!r}: fitted on scenario {aim.record.get('scenario_name')!r} "
-                         f"(sha256 {fitted_on[:12]}...), not on this {scenario.name!r} (sha256 "
-                         f"{scenario_sha256(scenario)[:12]}...)")
+                         f"(sha256 {fitted_on[:12]}...), not on this {scenario.name!r} (sha256 {sha[:12]}...)")
     pilot_seed = (aim.record.get("pilot") or {}).get("seed")
     if seed is not None and pilot_seed is not None and int(pilot_seed) != int(seed):
         raise UsageError(f"{flag} {str(path)!r}: the proposal of a campaign of --seed {pilot_seed}, not {seed}")

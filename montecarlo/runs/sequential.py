@@ -152,8 +152,8 @@ def run_until_settled(scenario_arg, methods=None, max_episodes=None, batch=None,
                     st.write_run({KEY: state})
     except KeyboardInterrupt as exc:
         if not getattr(exc, "resume_hint_printed", False):  # interrupted between two batches
-            print(f"sequential campaign interrupted; resume with: {_resume_hint(scenario_arg, plan, backend, scheduler)}",
-                  file=sys.stderr)
+            print("sequential campaign interrupted; resume with: "
+                  f"{_resume_hint(scenario_arg, plan, backend, scheduler)}", file=sys.stderr)
             exc.resume_hint_printed = True
         raise
     return _result(run_dir, scenario, state, methods, plan, last, n_run, time.perf_counter() - t0, backend)
