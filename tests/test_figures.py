@@ -279,3 +279,26 @@ def test_two_moving_obstacles_step_labels_do_not_overlap():
                 assert not box_a.overlaps(box_b), (a, b)
     finally:
         plt.close(fig)
+
+
+def test_fig5_step_labels_lie_on_no_footprint(solved_builtins):
+    """Fig. 5 (b): a method whose footprint is away from CILQG's group is labelled with its step, and
+    no step label lies across a footprint (each label's box is apart from every footprint's box)."""
+    from matplotlib.patches import Polygon
+    plt = style.pyplot()
+    fig = figures.build_figure("fig5_dynamic.png", solved_builtins["dynamic"])
+    try:
+        fig.canvas.draw()
+        ax = next(a for a in fig.axes if a.get_title().startswith("(b)"))
+        labels = [t for t in ax.texts if t.get_text().startswith("k = ")]
+        footprints = [p for p in ax.patches if isinstance(p, Polygon) and not p.get_fill()]
+        snaps = 3
+        assert len(footprints) == snaps * 4   # the paper's four methods
+        # the moving obstacle's, CILQG's, and Open CILQG's (far behind the group) at each snapshot
+        assert len(labels) == 3 * snaps
+        for text in labels:
+            box = text.get_window_extent()
+            for patch in footprints:
+                assert not box.overlaps(patch.get_window_extent()), text.get_text()
+    finally:
+        plt.close(fig)

@@ -351,10 +351,10 @@ def _fig5(plt, solved):
                 low = min(e[:, 1].min(), box[:, 1].min())
                 ax_b.text(X[k, 0], low - 0.3, f"k = {k}", ha="center", va="top", fontsize=9, color=color)
                 pts.append(np.array([[X[k, 0], low - 1.3]]))
-            elif np.hypot(*(X[k, :2] - solved.plans[ref_m].states[k, :2])) > 2.5:  # away from the group
-                right = max(e[:, 0].max(), box[:, 0].max())
-                ax_b.text(right + 0.2, X[k, 1], f"k = {k}", ha="left", va="center", fontsize=9, color=color)
-                pts.append(np.array([[right + 2.2, X[k, 1]]]))
+            elif np.hypot(*(X[k, :2] - solved.plans[ref_m].states[k, :2])) > 2.5:  # away from the group: above
+                high = max(e[:, 1].max(), box[:, 1].max())                          # its own footprint
+                ax_b.text(X[k, 0], high + 0.3, f"k = {k}", ha="center", va="bottom", fontsize=9, color=color)
+                pts.append(np.array([[X[k, 0], high + 1.3]]))
     for m in methods:
         color, zo = method_color(m), method_zorder(m)
         X = solved.plans[m].states
