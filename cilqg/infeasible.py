@@ -195,9 +195,10 @@ def plan(x0, U0, U1, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U,
     result = with_iterations(result, result.outer_iterations + pre_outer, result.inner_iterations + pre_inner)
     if settings.penalty != BARRIER:
         return result
-    if result.status == STATUS_INFEASIBLE and settings.t_strong < settings.t0 and result.barrier_t < settings.t0:
-        # notes N25: the strong phase I found no feasible plan, and its least violating plan brakes;
-        # the least violating plan is sought from the warm start at t0 instead
+    if (result.status == STATUS_INFEASIBLE and settings.t_strong < cold_start(settings).t_strong
+            and result.barrier_t < settings.t0):
+        # notes N25: the warm start's strong phase I found no feasible plan, and its least violating plan
+        # brakes; the least violating plan is sought from the warm start on the cold schedule instead
         again = cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, cold_start(settings), X, U, Sigma,
                                 timer, relax, fresh_start(N, nc, u_lo, u_hi))
         result = with_iterations(again, result.outer_iterations + again.outer_iterations,

@@ -72,6 +72,8 @@ class SolverSettings:
     refine: bool = False       # refine Algorithm 1's plan on the belief-coupled problem (cilqg.refine, notes N31)
     strong_phase1: bool = False  # an infeasible warm start's phase I drops t to t0/mu where t0 makes no headway (N25)
     cold_first: bool = False   # an infeasible warm start: the cold run from zero controls first, phase I if it fails
+    strong_retry: bool = True  # a solve without a warm start whose plan stops before an obstacle: retried from zero
+    #                            controls with phase I dropping t to t0/mu where t0 makes no headway (notes N26)
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12
@@ -240,7 +242,7 @@ def _settings(s, dt, wheelbase, z, meas_floor, method, warm):
     return _k.Settings(
         dt=dt, wheelbase=wheelbase, z=z if tighten else 0.0,
         t0=float(s.t0), t0_feasible=float(s.t0_warm if warm else s.t0),
-        t_strong=float(s.t0 / s.mu if warm and s.strong_phase1 else s.t0),  # notes N25
+        t_strong=float(s.t0 / s.mu if warm and s.strong_phase1 else s.t0), t_strong_cold=float(s.t0),  # notes N25
         mu=float(s.mu), t_max=float(s.t_max),
         delta=float(s.relax_delta), weight=float(s.soft_weight), tol_inner=float(s.tol_inner),
         tol_x=float(s.tol_x), rho0=float(s.rho0), rho_max=float(s.rho_max), meas_floor=meas_floor,
@@ -305,7 +307,8 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     A warm start that ends at ``max_iterations``, or whose plan does not get past an obstacle, is
     compared in the same way with the cold starts (notes N29): a shifted plan can sit in a slow
     basin (a crawl after phase I or a braking fallback) that the outer loop leaves only a little
-    per iteration, or not at all.
+    per iteration, or not at all.  A solve without a warm start whose plan does not get past is
+    retried with a stronger phase I (`strong_retry`, ``SolverSettings.strong_retry``).
     The returned plan always holds controls; its ``status`` says whether the solver converged,
     ``blocked_by`` whether it stopped before it got past an obstacle, and ``start`` which start it
     comes from (a warm solve's ``cold`` or ``braking``: its warm start was replaced).
@@ -333,21 +336,22 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     nc = n_state_constraints.py_func(common[4])  # the kernel's own count, without a call into numba
     cold = cold_runs(N)  # the cold runs its starts share (notes N29)
 
-    def attempt(U_start, U_alt, from_warm, name):
-        """One run of Algorithm 1 from the start ``name``: ``(key, result, X, U, Sigma, blocked, relax,
-        start)``, the least key the best; ``start``: where its plan comes from (`PLAN_STARTS`)."""
+    def attempt(U_start, U_alt, from_warm, name, kernel=None, shared=cold, judged=compared):
+        """One run of Algorithm 1 from the start ``name`` (with ``settings[from_warm]``, or ``kernel``):
+        ``(key, result, X, U, Sigma, blocked, relax, start)``, the least key the best; ``start``: where
+        its plan comes from (`PLAN_STARTS`); ``shared``: the cold runs it shares."""
         X, U, Sigma = np.empty((N + 1, NX)), np.empty((N, NU)), np.empty((N + 1, NX, NX))
         relax, source = np.empty((N + 1, nc)), np.empty(1, np.int64)
-        r = run_plan(x0, U_start, U_alt, *common, settings[from_warm], X, U, Sigma, timer, relax, runs=cold,
-                     source=source)
-        blocked = blocking_obstacle(problem, X, gates) if compared else None
-        key = (blocked is not None, r.status != _k.STATUS_CONVERGED, not r.max_constraint < 0.0,
-               r.status != _k.STATUS_RECOVERED, r.cost)
-        return key, r, X, U, Sigma, blocked, relax, _FROM_COLD_RUN.get(int(source[0]), name)
+        r = run_plan(x0, U_start, U_alt, *common, settings[from_warm] if kernel is None else kernel, X, U, Sigma,
+                     timer, relax, runs=shared, source=source)
+        blocked = blocking_obstacle(problem, X, gates) if judged else None
+        return _start_key(r, blocked), r, X, U, Sigma, blocked, relax, _FROM_COLD_RUN.get(int(source[0]), name)
 
     runs = [attempt(*start) for start in starts]
     if warm and (runs[0][1].status == _k.STATUS_MAX_ITER or runs[0][5] is not None):
         runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
+    if not warm and problem.settings.strong_retry and m.penalty == BARRIER:
+        runs = strong_retry(problem, runs, gates, attempt, settings[False])  # notes N26
     _, r, X, U, Sigma, blocked, relax, start = min(runs, key=lambda run: run[0])
     relaxation = float(relax.max(initial=0.0)) if r.status == _k.STATUS_RECOVERED else 0.0  # else zeros
     relaxed_steps = int(np.flatnonzero(relax.max(axis=1) > 0.0)[-1]) if relaxation > 0.0 else 0
@@ -375,6 +379,33 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 blocked_by="" if blocked is None else f"obstacle{blocked}", starts=len(runs),
                 relaxation=relaxation, relaxed_steps=relaxed_steps,
                 refine_iterations=int(refined), not_refined=not_refined, start=start)
+
+
+def _start_key(result, blocked):
+    """`solve`'s order of the plans of its starts (notes N26), least first: getting past the obstacles,
+    converged, feasible, not recovered, then least tracking cost."""
+    return (blocked is not None, result.status != _k.STATUS_CONVERGED, not result.max_constraint < 0.0,
+            result.status != _k.STATUS_RECOVERED, result.cost)
+
+
+def strong_retry(problem, runs, gates, attempt, cold):
+    """Notes N26: where the plan of a solve without a warm start (the best of its ``runs``, `solve`'s
+    attempts) stops before an obstacle that the reference passes, phase I may have stalled in front
+    of it.  One more attempt from zero controls then lets phase I drop ``t`` to ``t0/mu`` where ``t0``
+    makes no headway (``cold``: the solve's kernel settings; with cold runs of its own).  Returns
+    ``runs``, and if that plan gets past, the retry with them and each run keyed by whether it does."""
+    if blocking_obstacle(problem, min(runs, key=lambda run: run[0])[2], gates) is None:
+        return runs
+    t = cold.t0 / cold.mu
+    retry = attempt(np.zeros((problem.horizon, NU)), _NO_START, False, "cold",
+                    cold._replace(t_strong=t, t_strong_cold=t), cold_runs(problem.horizon), True)
+    if retry[5] is not None:
+        return runs
+    judged = []
+    for key, r, X, *rest in runs:
+        blocked = blocking_obstacle(problem, X, gates)
+        judged.append((_start_key(r, blocked), r, X, rest[0], rest[1], blocked, *rest[3:]))
+    return judged + [retry]
 
 
 def not_refinable(method, max_constraint, relaxation):

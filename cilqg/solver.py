@@ -32,6 +32,7 @@ class Settings(NamedTuple):
     t0: float                 # initial barrier parameter t (a cold start)
     t0_feasible: float        # initial t from a strictly feasible start
     t_strong: float           # phase I drops to it where t0 makes no headway (t0: never; notes N25)
+    t_strong_cold: float      # the same for the cold runs (zero controls, braking) of this solve (notes N20, N25)
     mu: float                 # t <- mu t per outer iteration
     t_max: float              # final t
     delta: float              # the relaxed barrier's slack threshold (phase I)
@@ -146,14 +147,15 @@ def inner_penalty(settings, t, feasible):
 
 @njit
 def cold_start(settings):
-    """``settings`` with the cold barrier schedule: ``t0`` also from a strictly feasible start."""
+    """``settings`` with the cold barrier schedule: ``t0`` also from a strictly feasible start, and
+    the cold runs' phase I (``t_strong_cold``)."""
     s = settings
-    return Settings(dt=s.dt, wheelbase=s.wheelbase, z=s.z, t0=s.t0, t0_feasible=s.t0, t_strong=s.t0, mu=s.mu,
-                    t_max=s.t_max, delta=s.delta, weight=s.weight, tol_inner=s.tol_inner, tol_x=s.tol_x, rho0=s.rho0,
-                    rho_max=s.rho_max, meas_floor=s.meas_floor, backoff=s.backoff,
-                    speed_sensitivity=s.speed_sensitivity, max_outer=s.max_outer, max_inner=s.max_inner,
-                    max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty, recover=s.recover,
-                    cold_first=0)
+    return Settings(dt=s.dt, wheelbase=s.wheelbase, z=s.z, t0=s.t0, t0_feasible=s.t0, t_strong=s.t_strong_cold,
+                    t_strong_cold=s.t_strong_cold, mu=s.mu, t_max=s.t_max, delta=s.delta, weight=s.weight,
+                    tol_inner=s.tol_inner, tol_x=s.tol_x, rho0=s.rho0, rho_max=s.rho_max, meas_floor=s.meas_floor,
+                    backoff=s.backoff, speed_sensitivity=s.speed_sensitivity, max_outer=s.max_outer,
+                    max_inner=s.max_inner, max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty,
+                    recover=s.recover, cold_first=0)
 
 
 @njit(inline='always')

@@ -20,6 +20,13 @@ _SECTIONS = {
 }
 
 
+def without_retry(problem):
+    """``problem`` whose cold solve makes the cold runs of a replan: without the stronger phase I that
+    a cold solve stopping before an obstacle is retried with (`cilqg.problem.strong_retry`)."""
+    from dataclasses import replace
+    return replace(problem, settings=replace(problem.settings, strong_retry=False))
+
+
 def scenario_toml(name="test", p=0.98, horizon=20, dt=0.2, extra="", **sections):
     """A valid scenario file's text: the shared base sections, each replaceable by a keyword
     (``noise="actuator_std = ..."``), with ``extra`` TOML (obstacles, episode, solver) appended."""

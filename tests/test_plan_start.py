@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cilqg.problem import PLAN_STARTS, solve
+from conftest import without_retry
 from montecarlo.records import EpisodeResult, StepRecord
 from montecarlo.results import stats
 from montecarlo.results.store import Store
@@ -84,7 +85,7 @@ def test_a_replan_says_whether_its_plan_comes_from_the_warm_start_or_a_cold_one(
         assert plan.start in PLAN_STARTS
         if plan.status != "converged" or plan.start not in seen:
             continue
-        cold = solve(problem, method)
+        cold = solve(without_retry(problem), method)   # the cold run a replan makes, as a solve
         same = np.array_equal(cold.controls, plan.controls)
         if plan.start == "cold":    # the same cold run from zero controls, which then converged
             assert cold.start == "cold" and same
@@ -127,7 +128,7 @@ def test_cold_first_takes_the_cold_solve_or_else_solves_as_before():
             continue                                              # a feasible warm start: the setting does nothing
         first = replace(problem, settings=replace(problem.settings, cold_first=True))
         quick = solve(first, "cilqg-cl", warm_start=U0, warm_states=X0)
-        cold = solve(problem, "cilqg-cl")
+        cold = solve(without_retry(problem), "cilqg-cl")
         if cold.max_constraint < 0.0 and cold.start == "cold":    # the cold run ends strictly feasible
             assert quick.start == "cold" and np.array_equal(quick.controls, cold.controls)
             assert quick.status == cold.status and _counts(quick) == _counts(cold)   # that run alone

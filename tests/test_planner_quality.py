@@ -7,6 +7,7 @@ import pytest
 
 from cilqg.timing import timer
 from cilqg.problem import METHODS, solve
+from conftest import without_retry
 from scenarios.loader import load
 
 
@@ -150,6 +151,7 @@ def test_strong_phase1_is_a_solver_setting_of_the_scenario_file():
     at = next(i for i, line in enumerate(lines) if line.startswith("[solver]"))
     with_line = lambda line: "\n".join(lines[:at + 1] + [line] + lines[at + 1:])
     assert loads(with_line("strong_phase1 = true")).problem().settings.strong_phase1 is True
+    assert loads(with_line("strong_retry = false")).problem().settings.strong_retry is False
     assert load("two-static").problem().settings.strong_phase1 is False
     with pytest.raises(ScenarioError, match="strong_phase1"):
         loads(with_line("strong_phase1 = 1"))
@@ -280,11 +282,14 @@ def test_the_trap_is_detected_only_where_the_rollout_heads_at_an_obstacle(box_on
 
 def test_without_detours_a_cold_solve_stops_in_front_and_says_so(box_on_road):
     """The symmetric trap: from zero controls CILQR brakes in front of the margin and converges
-    there; the plan reports the obstacle it stopped in front of."""
-    plan = solve(box_on_road, "cilqr", detour=False)
+    there; the plan reports the obstacle it stopped in front of.  The stronger phase I of
+    `problem.strong_retry` gets CILQR round but not CILQG: the detours are still needed."""
+    plan = solve(without_retry(box_on_road), "cilqr", detour=False)
     assert plan.status == "converged"
     assert plan.states[-1, 0] < BOX_ON_ROAD_BOX[0] - 2.2 and np.abs(plan.states[:, 1]).max() < 0.1
     assert plan.blocked and plan.blocked_by == "obstacle0"
+    assert not solve(box_on_road, "cilqr", detour=False).blocked
+    assert solve(box_on_road, "cilqg", detour=False).blocked_by == "obstacle0"
 
 
 @pytest.mark.parametrize("method", list(METHODS))
@@ -309,6 +314,45 @@ def test_two_static_open_cilqg_reports_that_it_stops_before_the_gap():
     for method in ("cilqg", "cilqr", "gbsp"):
         plan = solve(problem, method)
         assert not plan.blocked and plan.starts == 1, method
+
+
+def _two_static_with_horizon(N, strong_retry=True):
+    import re
+    from scenarios.loader import loads
+    text = re.sub(r"^horizon = 50 ", f"horizon = {N} ", open(load("two-static").source).read(), flags=re.M)
+    problem = loads(text, f"<two-static, horizon {N}>").problem()
+    return problem if strong_retry else without_retry(problem)
+
+
+def test_a_cold_solve_whose_phase_i_stalls_in_the_gap_is_retried_with_a_stronger_barrier():
+    """Notes N26 (`problem.strong_retry`): with a 300-step horizon, phase I from zero controls stalls
+    in two-static's gap at t0 and is given up, and the braking start converges in front of
+    obstacle1.  The retry, whose phase I drops t to t0/mu, gets through at speed."""
+    before = solve(_two_static_with_horizon(300, strong_retry=False), "cilqg")
+    assert before.status == "converged" and before.blocked_by == "obstacle1"
+    assert before.start == "braking" and before.starts == 1 and before.states[-1, 0] < 25.0
+    problem = _two_static_with_horizon(300)
+    plan = solve(problem, "cilqg")
+    assert plan.status == "converged" and not plan.blocked and plan.max_constraint < 0.0
+    assert plan.starts == 2 and plan.start == "cold"
+    assert plan.states[-1, 0] > 0.95 * problem.ref[-1, 0] and plan.states[:, 2].min() > 4.5
+    assert plan.cost < 1e-2 * before.cost
+    assert plan.cost == pytest.approx(tracking_cost_numpy(problem, plan.states, plan.controls), rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["two-static", "curved-static", "dynamic"])
+def test_the_retry_leaves_the_plans_of_the_built_in_scenarios_as_they_were(name):
+    """At the built-in horizons no cold solve stalls in front of an obstacle: with and without the
+    retry every method's plan is the same, bit for bit, Open CILQG's on two-static included, whose
+    plan stops before the gap by design and whose retry stops too."""
+    problem = load(name).problem()
+    off = without_retry(problem)
+    assert problem.settings.strong_retry and not off.settings.strong_retry
+    for method in METHODS:
+        a, b = solve(off, method), solve(problem, method)
+        assert np.array_equal(a.controls, b.controls) and a.starts == b.starts and a.status == b.status, method
+        assert a.blocked_by == b.blocked_by == ("obstacle1" if (name, method) == ("two-static", "open-cilqg")
+                                                else ""), method
 
 
 def test_bench_replans_reports_the_status_mix_next_to_the_cold_mean(tmp_path, capsys):
@@ -426,7 +470,7 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
             continue
         found += 1
         plan = solve(problem, method, warm_start=U0, warm_states=X0)
-        cold = solve(problem, method)
+        cold = solve(without_retry(problem), method)  # the cold starts a replan is compared with
         # compared with the cold starts; their runs that the warm start's way out already made are
         # not made again (`infeasible.cold_run`), so the iterations can stay those of the warm start
         assert plan.starts >= 2 and plan.outer_iterations >= alone.outer_iterations
