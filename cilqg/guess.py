@@ -133,6 +133,28 @@ def _reference_frame(ref, points, s, along, lateral):
         lateral[v] = rx * -sn + ry * c
 
 
+def other_side(problem, states):
+    """Indices of the static obstacles that the positions ``states`` (K, 2+) pass on the other side from
+    the reference: an obstacle wholly on the left of the reference passed on its left (beside it
+    along the reference, margin included, and further left than its leftmost vertex), or one on the
+    right passed on its right.  An obstacle the reference runs through has no side of its own here
+    (N26's detours), and one the reference does not get past within the horizon is not counted."""
+    if not len(problem.polygons):
+        return []
+    s, along, lateral = reference_frame(problem, states)
+    out = []
+    for i, poly in enumerate(problem.polygons):
+        _, a, lat = reference_frame(problem, poly)
+        margin = float(problem.poly_margin[i])
+        s_in, s_out = a.min() - margin, a.max() + margin
+        beside = lateral[(along >= s_in) & (along <= s_out)]
+        if s[-1] <= s_out or not beside.size:
+            continue
+        if lat.min() > 0.0 and beside.max() > lat.max() or lat.max() < 0.0 and beside.min() < lat.min():
+            out.append(i)
+    return out
+
+
 def detour_states(problem, i, side, clearance=DETOUR_CLEARANCE):
     """The reference shifted sideways (``side`` +1: left of it, -1: right) so that it passes
     obstacle ``i`` ``clearance`` outside its margin, ramped in and out smoothly along the

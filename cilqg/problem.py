@@ -13,7 +13,7 @@ from .model import NU, NX, curvature
 from . import solver as _k
 from .infeasible import BRAKING, ZERO, cold_runs, run_plan
 from .timing import PHASE_NAMES, timer as phase_timer
-from .guess import blocking_obstacle, detours, obstacle_gates, track
+from .guess import blocking_obstacle, detours, obstacle_gates, other_side, track
 from .ilqr import plan_tracking_cost
 from .interrupts import critical
 from .refine import run_refine
@@ -72,8 +72,9 @@ class SolverSettings:
     refine: bool = False       # refine Algorithm 1's plan on the belief-coupled problem (cilqg.refine, notes N31)
     strong_phase1: bool = False  # an infeasible warm start's phase I drops t to t0/mu where t0 makes no headway (N25)
     cold_first: bool = False   # an infeasible warm start: the cold run from zero controls first, phase I if it fails
-    strong_retry: bool = True  # a solve without a warm start whose plan stops before an obstacle: retried from zero
-    #                            controls with phase I dropping t to t0/mu where t0 makes no headway (notes N26)
+    strong_retry: bool = True  # a solve without a warm start whose plan stops before an obstacle, or passes one on
+    #                            the other side from the reference: retried with phase I dropping t to t0/mu where
+    #                            t0 makes no headway, from zero controls or from the reference (notes N26)
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12
@@ -307,8 +308,9 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     A warm start that ends at ``max_iterations``, or whose plan does not get past an obstacle, is
     compared in the same way with the cold starts (notes N29): a shifted plan can sit in a slow
     basin (a crawl after phase I or a braking fallback) that the outer loop leaves only a little
-    per iteration, or not at all.  A solve without a warm start whose plan does not get past is
-    retried with a stronger phase I (`strong_retry`, ``SolverSettings.strong_retry``).
+    per iteration, or not at all.  A solve without a warm start whose plan does not get past, or
+    passes an obstacle on the other side from the reference, is retried with a stronger phase I
+    (`strong_retry`, ``SolverSettings.strong_retry``).
     The returned plan always holds controls; its ``status`` says whether the solver converged,
     ``blocked_by`` whether it stopped before it got past an obstacle, and ``start`` which start it
     comes from (a warm solve's ``cold`` or ``braking``: its warm start was replaced).
@@ -350,8 +352,8 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     runs = [attempt(*start) for start in starts]
     if warm and (runs[0][1].status == _k.STATUS_MAX_ITER or runs[0][5] is not None):
         runs += [attempt(*start) for start in cold_starts(problem, m, u_lo, u_hi, detour)]  # notes N29
-    if not warm and problem.settings.strong_retry and m.penalty == BARRIER:
-        runs = strong_retry(problem, runs, gates, attempt, settings[False])  # notes N26
+    if not warm and problem.settings.strong_retry:
+        runs = strong_retry(problem, runs, gates, attempt, settings[False], u_lo, u_hi)  # notes N26
     _, r, X, U, Sigma, blocked, relax, start = min(runs, key=lambda run: run[0])
     relaxation = float(relax.max(initial=0.0)) if r.status == _k.STATUS_RECOVERED else 0.0  # else zeros
     relaxed_steps = int(np.flatnonzero(relax.max(axis=1) > 0.0)[-1]) if relaxation > 0.0 else 0
@@ -388,24 +390,37 @@ def _start_key(result, blocked):
             result.status != _k.STATUS_RECOVERED, result.cost)
 
 
-def strong_retry(problem, runs, gates, attempt, cold):
-    """Notes N26: where the plan of a solve without a warm start (the best of its ``runs``, `solve`'s
-    attempts) stops before an obstacle that the reference passes, phase I may have stalled in front
-    of it.  One more attempt from zero controls then lets phase I drop ``t`` to ``t0/mu`` where ``t0``
-    makes no headway (``cold``: the solve's kernel settings; with cold runs of its own).  Returns
-    ``runs``, and if that plan gets past, the retry with them and each run keyed by whether it does."""
-    if blocking_obstacle(problem, min(runs, key=lambda run: run[0])[2], gates) is None:
+def strong_retry(problem, runs, gates, attempt, cold, u_lo, u_hi):
+    """Notes N26: a solve without a warm start whose plan (the best of its ``runs``, `solve`'s attempts)
+    stops before an obstacle that the reference passes, or passes one on the other side from the
+    reference (`guess.other_side`: a start heading away from the reference), may have met a phase I
+    that stalled in front of the obstacle, or never had a start on the reference's side.  One more
+    attempt, whose phase I drops ``t`` to ``t0/mu`` where ``t0`` makes no headway (``cold``: the solve's
+    kernel settings; with cold runs of its own), starts from zero controls in the first case and from
+    the reference followed by `guess.track` (a detour of no offset) in the second.  Returns ``runs``,
+    and with them (each keyed by whether it gets past) the retry, if it gets past."""
+    N, X = problem.horizon, min(runs, key=lambda run: run[0])[2]
+    if blocking_obstacle(problem, X, gates) is None and not other_side(problem, X):
         return runs
+    along = track(np.ascontiguousarray(problem.x0, float), np.ascontiguousarray(problem.ref, float),
+                  np.zeros((N, NU)), u_lo, u_hi, float(problem.dt), float(problem.wheelbase),
+                  np.empty((N + 1, NX)), np.empty((N, NU)))[1]
     t = cold.t0 / cold.mu
-    retry = attempt(np.zeros((problem.horizon, NU)), _NO_START, False, "cold",
-                    cold._replace(t_strong=t, t_strong_cold=t), cold_runs(problem.horizon), True)
-    if retry[5] is not None:
-        return runs
+    strong = cold._replace(t_strong=t, t_strong_cold=t)
+    retries = [attempt(U, _NO_START, False, name, strong, cold_runs(N), True)
+               for U, name in ((np.zeros((N, NU)), "cold"), (along, "detour"))]
+    passing = [r for r in retries if r[5] is None and not other_side(problem, r[2])]
+    return _judged(problem, runs, gates) + passing if passing else runs
+
+
+def _judged(problem, runs, gates):
+    """`solve`'s ``runs`` each keyed by whether its plan gets past the obstacles (a solve of one start
+    does not judge it)."""
     judged = []
     for key, r, X, *rest in runs:
         blocked = blocking_obstacle(problem, X, gates)
         judged.append((_start_key(r, blocked), r, X, rest[0], rest[1], blocked, *rest[3:]))
-    return judged + [retry]
+    return judged
 
 
 def not_refinable(method, max_constraint, relaxation):

@@ -334,9 +334,45 @@ def test_a_cold_solve_whose_phase_i_stalls_in_the_gap_is_retried_with_a_stronger
     problem = _two_static_with_horizon(300)
     plan = solve(problem, "cilqg")
     assert plan.status == "converged" and not plan.blocked and plan.max_constraint < 0.0
-    assert plan.starts == 2 and plan.start == "cold"
+    assert plan.starts == 3 and plan.start in ("cold", "detour")   # the retries from zero controls, the reference
     assert plan.states[-1, 0] > 0.95 * problem.ref[-1, 0] and plan.states[:, 2].min() > 4.5
     assert plan.cost < 1e-2 * before.cost
+    assert plan.cost == pytest.approx(tracking_cost_numpy(problem, plan.states, plan.controls), rel=1e-12)
+
+
+def _two_static_heading(theta, strong_retry=True):
+    from scenarios.loader import loads
+    text = open(load("two-static").source).read().replace("mean = [0.0, 0.0, 6.0, 0.0]", f"mean = [0.0, 0.0, 6.0, {theta}]")
+    problem = loads(text, f"<two-static, heading {theta}>").problem()
+    return problem if strong_retry else without_retry(problem)
+
+
+def test_other_side_tells_a_path_that_passes_an_obstacle_away_from_the_reference():
+    from cilqg.guess import other_side
+    problem = load("two-static").problem()
+    assert other_side(problem, problem.ref) == []
+    above = problem.ref.copy()
+    above[:, 1] = 9.0                       # beyond obstacle0 (y 3.3 .. 7), on its far side from the reference
+    assert other_side(problem, above) == [0]
+    above[:, 1] = -9.0                      # beyond obstacle1 (y -6 .. -2)
+    assert other_side(problem, above) == [1]
+    above[:, 1] = 1.0                       # through the gap, as the reference
+    assert other_side(problem, above) == []
+    assert other_side(problem, above[:10]) == []   # not beside the obstacles at all
+
+
+@pytest.mark.parametrize("method", ["cilqg", "cilqg-cl", "cilqr"])
+def test_a_start_heading_away_from_the_reference_is_retried_from_the_reference(method):
+    """Notes N26: headed 0.4 rad off the reference, the zero-control rollout passes above obstacle0,
+    and the cold plan stays there (the barrier keeps it on that side: cost over 1,000).  The retry
+    from the reference itself, followed by `guess.track`, goes through the gap."""
+    from cilqg.guess import other_side
+    before = solve(_two_static_heading(0.4, strong_retry=False), method)
+    problem = _two_static_heading(0.4)
+    assert other_side(problem, before.states) == [0] and before.cost > 1000.0
+    plan = solve(problem, method)
+    assert other_side(problem, plan.states) == [] and not plan.blocked
+    assert plan.status == "converged" and plan.start == "detour" and plan.cost < 50.0
     assert plan.cost == pytest.approx(tracking_cost_numpy(problem, plan.states, plan.controls), rel=1e-12)
 
 
