@@ -47,6 +47,44 @@ def test_vehicle_never_reverses():
     assert world.x[2] == pytest.approx(0.0, abs=1e-12)  # braked to a standstill, not beyond
 
 
+def test_the_vehicle_is_commanded_within_the_control_bounds():
+    """`simulator.command`: a command inside the bounds is the planner's, bit for bit; one outside is
+    limited to them (the steering angle to the angles of the curvature bounds)."""
+    sc = loads(OPEN_ROAD)
+    (amin, amax), (kmin, kmax) = sc.accel_bounds, sc.curvature_bounds
+    inside = np.array([0.3 * amax, np.arctan(0.5 * kmax * sc.wheelbase)])
+    assert np.array_equal(sim.command(sc, inside), inside)
+    sent = sim.command(sc, np.array([-99.5, 1.2]))
+    assert sent[0] == amin and np.tan(sent[1]) / sc.wheelbase == pytest.approx(kmax, rel=1e-12)
+    sent = sim.command(sc, np.array([42.9, -1.2]))
+    assert sent[0] == amax and np.tan(sent[1]) / sc.wheelbase == pytest.approx(kmin, rel=1e-12)
+
+
+def test_an_infeasible_plan_beyond_the_bounds_is_applied_within_them(monkeypatch):
+    """A plan far outside the control bounds (an infeasible one can be) reaches the vehicle limited to
+    them: the applied acceleration is the bound plus the actuator noise, the EKF predicts with the
+    same command, and the step records what the planner asked for."""
+    sc = loads(OPEN_ROAD)
+    real = episode_mod.solve
+
+    def wild(problem, method, **kw):
+        plan = real(problem, method, **kw)
+        plan.controls[:, 0] = 60.0 if problem.x0[2] < 20.0 else -60.0
+        return plan
+
+    monkeypatch.setattr(episode_mod, "solve", wild)
+    r = run_episode(sc, "cilqg", 0, 1, keep_plans=False)
+    assert r.status == "ok" and len(r.steps) >= 10
+    sigma_a = float(np.sqrt(sc.actuator_cov[0, 0]))
+    amin, amax = sc.accel_bounds
+    for s in r.steps:
+        assert abs(s.control[0]) == 60.0
+        assert amin - 6 * sigma_a <= s.applied[0] <= amax + 6 * sigma_a
+    v = np.array([s.true_state[2] for s in r.steps])
+    assert np.all(np.diff(v) <= (amax + 6 * sigma_a) * sc.dt)  # no faster than the bound allows
+    assert np.mean([s.nees for s in r.steps]) < 20.0          # the filter knows what was commanded
+
+
 def test_ekf_nees_stays_in_its_band():
     """A well-posed case (open road, moderate noise): the average NEES over episodes per step is
     chi-square consistent at nearly every step."""

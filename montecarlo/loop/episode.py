@@ -4,8 +4,9 @@ Step ``k`` (``k = 0 .. steps-1``):
   1. observe the moving obstacles; plan from the EKF belief ``(mean, P)`` at time ``t_k``, warm
      started from the previous plan shifted by one step (its controls, following its states in
      closed loop from the new mean: `cilqg.problem.solve` with ``warm_states``, notes N25);
-  2. apply ``u_k`` with sampled actuator noise to the truth; move the obstacles;
-  3. measure ``y_{k+1} = h(x_{k+1}, m)``; EKF predict with ``u_k``, update with ``y_{k+1}``;
+  2. command ``u_k`` limited to the control bounds (`simulator.command`) and apply it with sampled
+     actuator noise to the truth; move the obstacles;
+  3. measure ``y_{k+1} = h(x_{k+1}, m)``; EKF predict with the command, update with ``y_{k+1}``;
   4. record step ``k+1``: the true state, the estimate, the control that led there, the true
      margins of every constraint, collision, NEES, and the planner's statistics of that solve.
 The episode ends after ``scenario.episode_steps`` steps or once the vehicle has travelled
@@ -15,7 +16,8 @@ Planner fallback: a plan whose controls are not finite, or a planner that raises
 the previous plan shifted by one step (or, on the first step, by full braking with straight
 wheels); the step records ``fallback = True`` and status ``fallback``.  A plan the planner reports
 ``infeasible`` is its least-violating plan, one it reports ``recovered`` the optimum within the least
-relaxation of it (CILQG-CL, notes N30); either is applied as it is (status and relaxation recorded).
+relaxation of it (CILQG-CL, notes N30); either is applied as it is (status and relaxation recorded),
+its control limited to the control bounds like any other; the step records the planner's control.
 """
 import time
 import traceback
@@ -76,9 +78,10 @@ def _run(scenario, streams, method, result, on_step, keep_plans):
             controls = _fallback_controls(scenario, previous)
         previous, previous_states = controls, None if fallback else plan.states
         u = controls[0].copy()
-        world, applied = sim.advance(scenario, world, u, streams)
+        sent = sim.command(scenario, u)   # within the control bounds
+        world, applied = sim.advance(scenario, world, sent, streams)
         y = sim.sense(scenario, world, streams)
-        ekf.step(u, y)
+        ekf.step(sent, y)
         if not np.all(np.isfinite(world.x)) or not np.all(np.isfinite(ekf.x)):
             raise FloatingPointError(f"non-finite state at step {k + 1}")
         positions = sim.obstacle_positions(scenario, world)

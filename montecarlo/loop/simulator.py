@@ -69,6 +69,17 @@ def non_reversing(accel, speed, dt):
     return max(accel, -max(speed, 0.0) / dt)
 
 
+def command(scenario, u):
+    """The command the vehicle is given for the planner's control ``u = [a, delta]``: each input
+    limited to its control bounds (the acceleration to ``accel_bounds``, the steering angle to the
+    angles of ``curvature_bounds``).  A plan the planner could not make feasible may ask for more than
+    the vehicle can be commanded; within the bounds the command is ``u`` itself, bit for bit.  The
+    actuator noise then acts on the command (`advance`), so the applied input can still leave them."""
+    (amin, amax), (kmin, kmax) = scenario.accel_bounds, scenario.curvature_bounds
+    L = scenario.wheelbase
+    return np.array([min(max(u[0], amin), amax), min(max(u[1], np.arctan(kmin * L)), np.arctan(kmax * L))])
+
+
 def advance(scenario, world, u, streams):
     """Apply ``u`` with sampled actuator noise for one step; returns the new world and the applied input.
 
