@@ -120,7 +120,7 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
-from cilqg.geometry import oriented_box, signed_distance
+from cilqg.geometry import oriented_box, polygons_overlap, signed_distance
 from cilqg.problem import SolverSettings
 from cilqg.reference import Path, arc_points
 
@@ -210,6 +210,9 @@ def _build(top, text, source):
     name = top.string("name")
     if not name.strip():
         raise ScenarioError("name", "must not be empty")
+    unfit = [c for c in name if not c.isprintable() or c == "|"]
+    if unfit:  # it heads one-line summaries and the cells of Markdown tables
+        raise ScenarioError("name", f"must be one line of printable text without '|' (it has {unfit[0]!r})")
     description = top.string("description", default="")
     p = top.number("p", check=L.P)
     horizon = top.integer("horizon", check=L.HORIZON)
@@ -256,11 +259,7 @@ def _build(top, text, source):
         steps = ep.integer("steps", default=steps, check=L.EPISODE_STEPS)
         stop = ep.number("stop_distance", default=stop, check=L.STOP_DISTANCE)
 
-    for i, ob in enumerate(obstacles):
-        d, _ = signed_distance(mean[:2], ob.vertices)
-        if not d > 0:
-            raise ScenarioError(ini.name("mean"), f"initial position ({mean[0]:g}, {mean[1]:g}) is inside "
-                                f"obstacles[{i}] (signed distance {d:.3g} m; it must be > 0)")
+    _check_start(ini.name("mean"), mean, veh_length, veh_width, obstacles, moving)
 
     return Scenario(
         name=name, description=description, p=p, horizon=horizon, dt=dt, wheelbase=wheelbase,
@@ -269,6 +268,44 @@ def _build(top, text, source):
         reference=reference, ref_speed=ref_speed, accel_bounds=accel, curvature_bounds=curv, cost=cost,
         solver=solver, obstacles=obstacles, moving_obstacles=moving, episode_steps=steps, stop_distance=stop,
         source=source, text=text)
+
+
+def _check_start(field, mean, length, width, obstacles, moving):
+    """The vehicle must not start in a collision: its position outside every static obstacle, and its
+    footprint off every static obstacle and off every moving obstacle's footprint at t = 0 (every
+    episode would begin with one).  A start inside a safety margin is allowed (`start_in_margins`)."""
+    where = f"initial position ({mean[0]:g}, {mean[1]:g})"
+    footprint = oriented_box(mean[0], mean[1], mean[3], length, width)
+    for i, ob in enumerate(obstacles):
+        d, _ = signed_distance(mean[:2], ob.vertices)
+        if not d > 0:
+            raise ScenarioError(field, f"{where} is inside obstacles[{i}] (signed distance {d:.3g} m; it must be > 0)")
+        if polygons_overlap(footprint, ob.vertices):
+            raise ScenarioError(field, f"the vehicle's footprint at the {where} overlaps obstacles[{i}]")
+    for j, ob in enumerate(moving):
+        (centre,), (heading,) = ob.nominal([0.0])
+        if polygons_overlap(footprint, oriented_box(centre[0], centre[1], heading, ob.length, ob.width)):
+            raise ScenarioError(field, f"the vehicle's footprint at the {where} overlaps moving_obstacles[{j}] "
+                                       f"at t = 0 (at ({centre[0]:g}, {centre[1]:g}))")
+
+
+def start_in_margins(scenario):
+    """The safety margins the initial belief mean starts inside, one sentence each: the static ones,
+    and the moving ones about their positions at t = 0.  Every episode begins with those chance
+    constraints violated (`cilqg check` says so)."""
+    x = scenario.initial_mean
+    out = []
+    for i, ob in enumerate(scenario.obstacles):
+        d, _ = signed_distance(x[:2], ob.vertices)
+        if d < ob.margin:
+            out.append(f"the start lies inside the safety margin of obstacles[{i}] (signed distance {d:.3g} m, "
+                       f"margin {ob.margin:g} m)")
+    for j, ob in enumerate(scenario.moving_obstacles):
+        d = float(np.hypot(*(x[:2] - ob.nominal([0.0])[0][0])))
+        if d < ob.margin:
+            out.append(f"the start lies inside the safety margin of moving_obstacles[{j}] at t = 0 (distance "
+                       f"{d:.3g} m, margin {ob.margin:g} m)")
+    return out
 
 
 def _reference_points(ref):

@@ -316,3 +316,36 @@ def test_a_report_names_its_store_by_its_absolute_path(small_scenario, tmp_path,
     assert rc == 0 and f"`{out / 'campaign.sqlite'}`" in text and f"cilqg replay {out} " in text
     # the violated steps by replan status list CILQR too (its plans expect nothing: no belief), as its plot does
     assert "| `cilqr` | `converged` | " in text and " | — | — | " in text
+
+
+def test_a_campaign_keeps_its_scenario_file_by_its_absolute_path(small_scenario, tmp_path, monkeypatch, capsys):
+    """The report's re-run command named the scenario file as typed to validate, relative to where it ran."""
+    import shutil
+    work = tmp_path / "work"
+    work.mkdir()
+    shutil.copy(small_scenario, work / "mine.toml")
+    monkeypatch.chdir(work)
+    rc, _, _ = run_cli(["validate", "mine.toml", "--methods", "cilqr", "--episodes", "1", "--jobs", "1",
+                        "--out", "run"], capsys)
+    assert rc == 0
+    monkeypatch.chdir(tmp_path)
+    rc, _, _ = run_cli(["report", "work/run", "--no-screenshots"], capsys)
+    text = (work / "run" / "report.md").read_text()
+    assert rc == 0 and f"`cilqg record {work / 'mine.toml'} --method METHOD" in text
+
+
+def test_plan_says_what_of_an_infeasible_plan_a_vehicle_cannot_do(tmp_path, capsys):
+    """dynamic with a moving obstacle of kilometre-wide uncertainty (the loader's limit): no plan is
+    feasible, and the least violating one asks for -99 m/s^2 and reverses.  `plan` says so; in closed
+    loop the vehicle is commanded within the bounds (`simulator.command`)."""
+    text = (BUILTIN_DIR / "dynamic.toml").read_text()
+    text = text.replace("cov0_std = [0.2, 0.2]", "cov0_std = [1000.0, 1000.0]")
+    text = text.replace("cov_rate_std = [0.3, 0.3]", "cov_rate_std = [1000.0, 1000.0]")
+    path = tmp_path / "fog.toml"
+    path.write_text(text)
+    rc, out, _ = run_cli(["plan", path], capsys)
+    assert rc == 0 and "cilqg: infeasible" in out
+    assert "its acceleration leaves its bounds (" in out and "against [-4, 2]): in closed loop it is commanded" in out
+    assert "its speed goes below 0" in out
+    rc, out, _ = run_cli(["plan", "dynamic"], capsys)
+    assert rc == 0 and "leaves its bounds" not in out and "below 0" not in out

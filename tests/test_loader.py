@@ -486,9 +486,17 @@ CASES = [
      "obstacles[0].vertices"),
     ("degenerate-point", [(VERTS0, "vertices = [[25.0, 2.2], [25.0, 2.2], [25.0, 2.2]]")],
      "obstacles[0].vertices"),
+    # a name that would split a one-line summary or a Markdown table's row
+    ("name-newline", [('name = "base"', 'name = "two\\nlines"')], "name"),
+    ("name-tab", [('name = "base"', 'name = "a\\tb"')], "name"),
+    ("name-pipe", [('name = "base"', 'name = "a|b"')], "name"),
     # initial position inside a static obstacle
     ("initial-inside", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [28.0, 4.0, 6.0, 0.0]")], "initial.mean"),
     ("initial-inside-box", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [28.0, -3.0, 6.0, 0.0]")], "initial.mean"),
+    # ... or with its footprint on an obstacle
+    ("initial-footprint-overlaps", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [23.5, 4.0, 6.0, 0.0]")],
+     "initial.mean"),
+    ("initial-on-moving", [("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [1.0, 10.5, 6.0, 0.0]")], "initial.mean"),
     # control bounds straddle 0
     ("accel-positive", [("accel = [-4.0, 2.0]", "accel = [0.5, 2.0]")], "bounds.accel"),
     ("accel-max-0", [("accel = [-4.0, 2.0]", "accel = [-4.0, 0.0]")], "bounds.accel"),
@@ -518,6 +526,42 @@ def test_validation_rule(pairs, expected):
 def test_initial_inside_names_obstacle():
     err = field_of(mutate(("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [28.0, -3.0, 6.0, 0.0]")))
     assert "obstacles[1]" in err.message
+
+
+@pytest.mark.parametrize("mean, says", [
+    ("[23.5, 4.0, 6.0, 0.0]", "the vehicle's footprint at the initial position (23.5, 4) overlaps obstacles[0]"),
+    ("[1.0, 10.5, 6.0, 0.0]", "overlaps moving_obstacles[0] at t = 0 (at (0, 10))"),
+    ("[22.9, 4.0, 6.0, 0.0]", None),   # the footprint's front 0.1 m short of obstacle0
+])
+def test_a_start_in_a_collision_is_refused(mean, says):
+    text = mutate(("mean = [0.0, 0.0, 6.0, 0.0]", f"mean = {mean}"))
+    if says is None:
+        assert loads(text).initial_mean[0] == 22.9
+        return
+    err = field_of(text)
+    assert err.field == "initial.mean" and says in err.message, err.message
+
+
+def test_a_start_inside_a_margin_is_noted(tmp_path, capsys):
+    """A start inside a safety margin (static, or moving at t = 0) is a scenario whose every episode
+    begins with that constraint violated: `check` accepts it and says so."""
+    from montecarlo import cli
+    from scenarios.loader import start_in_margins
+    assert start_in_margins(loads(BASE)) == []
+    sc = loads(mutate(("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [28.0, 1.25, 6.0, 0.0]")))  # footprint clear
+    assert start_in_margins(sc) == ["the start lies inside the safety margin of obstacles[0] (signed distance "
+                                    "0.95 m, margin 1 m)"]
+    sc = loads(mutate(("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [0.0, 8.0, 6.0, 0.0]")))
+    assert start_in_margins(sc) == ["the start lies inside the safety margin of moving_obstacles[0] at t = 0 "
+                                    "(distance 2 m, margin 3 m)"]
+    path = tmp_path / "near.toml"
+    path.write_text(mutate(("mean = [0.0, 0.0, 6.0, 0.0]", "mean = [0.0, 8.0, 6.0, 0.0]")))
+    capsys.readouterr()
+    assert cli.main(["check", str(path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].endswith("p=0.98)") and out[1] == ("  note: the start lies inside the safety margin of "
+                                                     "moving_obstacles[0] at t = 0 (distance 2 m, margin 3 m): every "
+                                                     "episode begins with that chance constraint violated")
 
 
 def test_base_is_valid():
@@ -561,14 +605,16 @@ def _down(x):
     return math.nextafter(x, -math.inf)
 
 
-# (id, line of BASE, its replacement with {} for the value, just inside, just outside, expected field)
+# (id, line of BASE, its replacement with {} for the value, just inside, just outside, expected field[, a start
+# clear of the obstacles at that limit])
 LIMIT_CASES = [
     ("horizon-max", "horizon = 20", "horizon = {}", limits.MAX_HORIZON, limits.MAX_HORIZON + 1, "horizon"),
     ("dt-max", "dt = 0.2", "dt = {}", 10.0, _up(10.0), "dt"),
     ("dt-min", "dt = 0.2", "dt = {}", 1e-3, _down(1e-3), "dt"),
     ("wheelbase-min", "wheelbase = 2.5", "wheelbase = {}", 0.01, _down(0.01), "vehicle.wheelbase"),
     ("wheelbase-max", "wheelbase = 2.5", "wheelbase = {}", 100.0, _up(100.0), "vehicle.wheelbase"),
-    ("vehicle-width-max", "width = 1.8", "width = {}", 100.0, _up(100.0), "vehicle.width"),
+    ("vehicle-width-max", "width = 1.8", "width = {}", 100.0, _up(100.0), "vehicle.width",
+     "mean = [-200.0, 0.0, 6.0, 0.0]"),
     ("accel-std", "actuator_std = [0.3, 0.02]", "actuator_std = [{}, 0.02]", 100.0, _up(100.0),
      "noise.actuator_std"),
     ("curvature-std", "actuator_std = [0.3, 0.02]", "actuator_std = [0.3, {}]", 10.0, _up(10.0),
@@ -609,7 +655,8 @@ LIMIT_CASES = [
      "obstacles[0].vertices"),
     ("obstacle-margin", VERTS0 + "\nmargin = 1.0", VERTS0 + "\nmargin = {}", 100.0, _up(100.0),
      "obstacles[0].margin"),
-    ("box-length", BOX1, BOX1.replace("length = 6.0", "length = {}"), 1e6, _up(1e6), "obstacles[1].box.length"),
+    ("box-length", BOX1, BOX1.replace("length = 6.0", "length = {}"), 1e6, _up(1e6), "obstacles[1].box.length",
+     "mean = [0.0, 0.5, 6.0, 0.0]"),
     ("box-heading", BOX1, BOX1.replace("heading_deg = 0.0", "heading_deg = {}"), 3600.0, _up(3600.0),
      "obstacles[1].box.heading_deg"),
     ("moving-speed", "speed = 4.0", "speed = {}", 100.0, _up(100.0), "moving_obstacles[0].speed"),
@@ -625,12 +672,14 @@ LIMIT_CASES = [
 ]
 
 
-@pytest.mark.parametrize("line, template, inside, outside, expected",
-                         [pytest.param(*c[1:], id=c[0]) for c in LIMIT_CASES])
-def test_limit_inside_plans_and_outside_is_named(line, template, inside, outside, expected):
+@pytest.mark.parametrize("line, template, inside, outside, expected, start",
+                         [pytest.param(*c[1:6], c[6] if len(c) > 6 else None, id=c[0]) for c in LIMIT_CASES])
+def test_limit_inside_plans_and_outside_is_named(line, template, inside, outside, expected, start):
     """A scenario the loader accepts plans: at each limit every method returns finite controls;
-    just past it the loader names the field and quotes the range."""
-    sc = loads(mutate((line, template.replace("{}", repr(inside)))))
+    just past it the loader names the field and quotes the range.  (``start``: a start the loader
+    accepts with the obstacle at that limit, outside its margin.)"""
+    clear = [("mean = [0.0, 0.0, 6.0, 0.0]", start)] if start else []
+    sc = loads(mutate((line, template.replace("{}", repr(inside))), *clear))
     for method in METHODS:
         plan = solve(sc.problem(), method)
         assert np.all(np.isfinite(plan.controls)), (method, plan.status)

@@ -3,7 +3,7 @@
 import numpy as np
 
 from cilqg.problem import METHODS
-from scenarios.loader import builtin_names, load
+from scenarios.loader import builtin_names, load, start_in_margins
 
 from ..names import method_names
 from ..reporting.planning import plan_summary, plot_plan
@@ -42,6 +42,8 @@ def run_check(args):
     sc = load(args.file)
     print(f"{sc.source}: ok ({sc.name}: {counted(len(sc.obstacles), 'static obstacle')} and "
           f"{counted(len(sc.moving_obstacles), 'moving obstacle')}, N={sc.horizon}, dt={sc.dt}, p={sc.p})")
+    for note in start_in_margins(sc):
+        print(f"  note: {note}: every episode begins with that chance constraint violated")
     return 0
 
 
@@ -60,6 +62,22 @@ def _holds(margin, kind):
             f"> 0: a {kind} chance constraint does not hold")
 
 
+def _beyond_the_bounds(sc, plan, v):
+    """What of a plan (most likely an infeasible one) a vehicle cannot do: controls outside the control
+    bounds, which the closed loop limits to them (`montecarlo.loop.simulator.command`), and a speed
+    below 0 (the planner's hard bound; the vehicle never reverses)."""
+    a, kappa = plan.controls[:, 0], np.tan(plan.controls[:, 1]) / sc.wheelbase
+    lines = []
+    for name, x, (lo, hi), unit in (("acceleration", a, sc.accel_bounds, "m/s^2"),
+                                    ("curvature", kappa, sc.curvature_bounds, "1/m")):
+        if x.min() < lo or x.max() > hi:
+            lines.append(f"its {name} leaves its bounds ({x.min():.4g} .. {x.max():.4g} {unit} against "
+                         f"[{lo:g}, {hi:g}]): in closed loop it is commanded within them")
+    if v.min() < 0.0:
+        lines.append("its speed goes below 0 (the hard bound v >= 0; the vehicle never reverses)")
+    return lines
+
+
 def run_plan(args):
     (method,) = method_names(args.method, flag="--method", allow_many=False)
     if args.plot is not None:
@@ -74,7 +92,7 @@ def run_plan(args):
         print(json_text(out))
         return 0
     v = np.asarray(out["states"])[:, 2]
-    refined = f", refined in {plan.refine_iterations} iterations" if plan.refine_iterations else ""
+    refined = f", refined in {counted(plan.refine_iterations, 'iteration')}" if plan.refine_iterations else ""
     print(f"{sc.name} / {method}: {plan.status} in {plan.solve_ms:.2f} ms "
           f"({plan.outer_iterations} outer, {plan.inner_iterations} inner iterations{refined}), tracking cost "
           f"{plan.cost:.3f} (+ barrier {plan.barrier_cost:.3f})")
@@ -90,6 +108,8 @@ def run_plan(args):
     print(f"  control_margin {signed(control)}  ({_holds(control, 'control')})")
     print(f"  speed min/end  {v.min():.2f} / {v[-1]:.2f} m/s, final position "
           f"({out['states'][-1][0]:.1f}, {out['states'][-1][1]:.1f})")
+    for line in _beyond_the_bounds(sc, plan, v):
+        print(f"  {line}")
     if args.plot is not None:
         print(f"  plot: {args.plot}")
     return 0

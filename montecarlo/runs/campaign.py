@@ -295,7 +295,8 @@ def _write_meta(store, plan, scenario, argv, workers, backend, extra=None):
     if stored is None:
         store.write_run({
             "scenario_name": scenario.name, "scenario_text": scenario.text, "scenario_sha256": plan["sha"],
-            "scenario_source": scenario.source, "seed": plan["seed"], "package_version": package_version(),
+            "scenario_source": os.path.abspath(scenario.source) if os.path.isfile(scenario.source) else scenario.source,
+            "seed": plan["seed"], "package_version": package_version(),
             "methods": plan["methods"], "episodes": plan["episodes"], "p": scenario.p, "horizon": scenario.horizon,
             "dt": scenario.dt, "state_names": state_constraint_names(scenario), "created": now,
             "machine": {"platform": platform.platform(), "python": platform.python_version(),
