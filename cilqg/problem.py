@@ -74,7 +74,7 @@ class SolverSettings:
     cold_first: bool = False   # an infeasible warm start: the cold run from zero controls first, phase I if it fails
     strong_retry: bool = True  # a solve without a warm start whose plan stops before an obstacle, or passes one on
     #                            the other side from the reference: retried with phase I dropping t to t0/mu where
-    #                            t0 makes no headway, from zero controls or from the reference (notes N26)
+    #                            t0 makes no headway, from zero controls and from the reference (notes N26)
     max_outer: int = 12
     max_inner: int = 8
     max_line_search: int = 12
@@ -394,11 +394,11 @@ def strong_retry(problem, runs, gates, attempt, cold, u_lo, u_hi):
     """Notes N26: a solve without a warm start whose plan (the best of its ``runs``, `solve`'s attempts)
     stops before an obstacle that the reference passes, or passes one on the other side from the
     reference (`guess.other_side`: a start heading away from the reference), may have met a phase I
-    that stalled in front of the obstacle, or never had a start on the reference's side.  One more
-    attempt, whose phase I drops ``t`` to ``t0/mu`` where ``t0`` makes no headway (``cold``: the solve's
-    kernel settings; with cold runs of its own), starts from zero controls in the first case and from
-    the reference followed by `guess.track` (a detour of no offset) in the second.  Returns ``runs``,
-    and with them (each keyed by whether it gets past) the retry, if it gets past."""
+    that stalled in front of the obstacle, or never had a start on the reference's side.  Two more
+    attempts, whose phase I drops ``t`` to ``t0/mu`` where ``t0`` makes no headway (``cold``: the solve's
+    kernel settings; each with cold runs of its own), start from zero controls and from the reference
+    followed by `guess.track` (a detour of no offset).  Returns ``runs``, and with them (each keyed by
+    whether it gets past) the retries that get past on the reference's side."""
     N, X = problem.horizon, min(runs, key=lambda run: run[0])[2]
     if blocking_obstacle(problem, X, gates) is None and not other_side(problem, X):
         return runs
