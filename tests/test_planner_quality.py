@@ -342,7 +342,8 @@ def test_a_cold_solve_whose_phase_i_stalls_in_the_gap_is_retried_with_a_stronger
 
 def _two_static_heading(theta, strong_retry=True):
     from scenarios.loader import loads
-    text = open(load("two-static").source).read().replace("mean = [0.0, 0.0, 6.0, 0.0]", f"mean = [0.0, 0.0, 6.0, {theta}]")
+    text = open(load("two-static").source).read()
+    text = text.replace("mean = [0.0, 0.0, 6.0, 0.0]", f"mean = [0.0, 0.0, 6.0, {theta}]")
     problem = loads(text, f"<two-static, heading {theta}>").problem()
     return problem if strong_retry else without_retry(problem)
 
