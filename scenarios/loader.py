@@ -12,7 +12,7 @@ float is expected (``dt = 1``), but not the other way round, and booleans are ne
 
 ::
 
-    name = "two-static"              # str, required
+    name = "two-static"              # str, required: one line, printable, no '|'
     description = "..."              # str, optional
     p = 0.98                         # chance level, 0.5 < p < 1
     horizon = 50                     # N, integer in [2, 1000]
@@ -31,7 +31,8 @@ float is expected (``dt = 1``), but not the other way round, and booleans are ne
     measurement_floor = 1e-6         # > 0, optional (default 1e-6)
 
     [initial]                        # required: the initial belief N(mean, cov)
-    mean = [0.0, 0.0, 6.0, 0.0]      # [px, py, v, theta]; v >= 0
+    mean = [0.0, 0.0, 6.0, 0.0]      # [px, py, v, theta]; v >= 0; the footprint there off every
+                                     # obstacle (a moving one at t = 0), the position outside them
     std = [0.1, 0.1, 0.1, 0.01]      # -> diag(std^2)
     # cov = [[...], ...]             # ... or the full 4x4 covariance
 
@@ -134,6 +135,13 @@ BUILTIN_DIR = FilePath(__file__).resolve().parent
 
 _BOM = "\ufeff"  # a UTF-8 byte order mark, decoded
 # ---------------------------------------------------------------------------- entry points
+def scenario_format():
+    """The file format of this module's docstring (its "File format" section on), as `cilqg scenarios
+    --format` prints it."""
+    doc = __doc__
+    return doc[doc.index("File format"):].rstrip() + "\n"
+
+
 def builtin_names():
     """Sorted names of the built-in scenarios (the ``*.toml`` stems in `BUILTIN_DIR`)."""
     return sorted(p.stem for p in BUILTIN_DIR.glob("*.toml") if p.is_file())

@@ -349,3 +349,14 @@ def test_plan_says_what_of_an_infeasible_plan_a_vehicle_cannot_do(tmp_path, caps
     assert "its speed goes below 0" in out
     rc, out, _ = run_cli(["plan", "dynamic"], capsys)
     assert rc == 0 and "leaves its bounds" not in out and "below 0" not in out
+
+
+def test_scenarios_format_prints_the_file_format(capsys):
+    """The format was documented only in the loader's docstring, out of reach of a user who installed
+    the package; `cilqg scenarios --format` prints it, every table of a scenario file included."""
+    rc, out, _ = run_cli(["scenarios", "--format"], capsys)
+    assert rc == 0 and out.startswith("File format\n")
+    for table in ("[vehicle]", "[noise]", "[initial]", "[reference]", "[bounds]", "[cost]", "[solver]",
+                  "[[obstacles]]", "[[moving_obstacles]]", "[episode]"):
+        assert table in out, table
+    assert "Errors." in out

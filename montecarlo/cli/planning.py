@@ -3,7 +3,7 @@
 import numpy as np
 
 from cilqg.problem import METHODS
-from scenarios.loader import builtin_names, load, start_in_margins
+from scenarios.loader import builtin_names, load, scenario_format, start_in_margins
 
 from ..names import method_names
 from ..reporting.planning import plan_summary, plot_plan
@@ -17,9 +17,14 @@ REFINE_HELP = "refine each plan on the belief-coupled problem (cilqg.refine, not
 # ------------------------------------------------------------------ scenarios
 def add_scenarios_arguments(p):
     p.add_argument("--json", action="store_true", help="print a JSON list")
+    p.add_argument("--format", action="store_true", help="print the scenario file format (every key, its unit "
+                                                         "and range) instead")
 
 
 def run_scenarios(args):
+    if args.format:
+        print(scenario_format())
+        return 0
     rows = []
     for name in builtin_names():
         sc = load(name)
