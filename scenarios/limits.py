@@ -85,7 +85,8 @@ POSITION_STD = Range(0.0, 1e3, "m: 1 km")
 SPEED_STD = Range(0.0, 100.0, "m/s: 360 km/h")
 HEADING_STD = Range(0.0, math.pi, "rad: a wider spread carries no heading information")
 STATE_STD = (POSITION_STD, POSITION_STD, SPEED_STD, HEADING_STD)
-MEASUREMENT_STD = Range(0.0, 10.0, "per m/s of speed, as y = x + v m: 1 km of position noise at 100 m/s")
+MEASUREMENT_STD = Range(0.0, 10.0, "the noise grows with the speed, y = x + v m: a std s here is s * v m of "
+                        "position noise at v m/s, 1 km at 100 m/s for s = 10")
 MEASUREMENT_FLOOR = Range(0.0, 1e6, "a variance, std at most 1 km, and above 0: at a standstill it alone keeps the "
                           "EKF's innovation covariance invertible, notes N22", lo_open=True)
 OBSTACLE_STD = (POSITION_STD, POSITION_STD)
