@@ -383,10 +383,10 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
                 refine_iterations=int(refined), not_refined=not_refined, start=start)
 
 
-def _start_key(result, blocked):
+def _start_key(result, blocked, discarded=False):
     """`solve`'s order of the plans of its starts (notes N26), least first: getting past the obstacles,
-    converged, feasible, not recovered, then least tracking cost."""
-    return (blocked is not None, result.status != _k.STATUS_CONVERGED, not result.max_constraint < 0.0,
+    converged, feasible, not recovered, then least tracking cost (a ``discarded`` plan last of all)."""
+    return (discarded, blocked is not None, result.status != _k.STATUS_CONVERGED, not result.max_constraint < 0.0,
             result.status != _k.STATUS_RECOVERED, result.cost)
 
 
@@ -397,8 +397,9 @@ def strong_retry(problem, runs, gates, attempt, cold, u_lo, u_hi):
     that stalled in front of the obstacle, or never had a start on the reference's side.  Two more
     attempts, whose phase I drops ``t`` to ``t0/mu`` where ``t0`` makes no headway (``cold``: the solve's
     kernel settings; each with cold runs of its own), start from zero controls and from the reference
-    followed by `guess.track` (a detour of no offset).  Returns ``runs``, and with them (each keyed by
-    whether it gets past) the retries that get past on the reference's side."""
+    followed by `guess.track` (a detour of no offset).  Returns ``runs`` and the retries, each keyed by
+    whether it gets past; a retry that does not get past on the reference's side is kept out of the
+    choice (its iterations and time count, like every start's)."""
     N, X = problem.horizon, min(runs, key=lambda run: run[0])[2]
     if blocking_obstacle(problem, X, gates) is None and not other_side(problem, X):
         return runs
@@ -409,8 +410,11 @@ def strong_retry(problem, runs, gates, attempt, cold, u_lo, u_hi):
     strong = cold._replace(t_strong=t, t_strong_cold=t)
     retries = [attempt(U, _NO_START, False, name, strong, cold_runs(N), True)
                for U, name in ((np.zeros((N, NU)), "cold"), (along, "detour"))]
-    passing = [r for r in retries if r[5] is None and not other_side(problem, r[2])]
-    return _judged(problem, runs, gates) + passing if passing else runs
+    out = _judged(problem, runs, gates)
+    for key, r, X, *rest in retries:
+        discarded = key[1] or bool(other_side(problem, X))
+        out.append((_start_key(r, rest[2], discarded), r, X, *rest))
+    return out
 
 
 def _judged(problem, runs, gates):

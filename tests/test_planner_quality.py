@@ -381,13 +381,16 @@ def test_a_start_heading_away_from_the_reference_is_retried_from_the_reference(m
 def test_the_retry_leaves_the_plans_of_the_built_in_scenarios_as_they_were(name):
     """At the built-in horizons no cold solve stalls in front of an obstacle: with and without the
     retry every method's plan is the same, bit for bit, Open CILQG's on two-static included, whose
-    plan stops before the gap by design and whose retry stops too."""
+    plan stops before the gap by design: its two retries stop too, and are counted but not taken."""
     problem = load(name).problem()
     off = without_retry(problem)
     assert problem.settings.strong_retry and not off.settings.strong_retry
     for method in METHODS:
         a, b = solve(off, method), solve(problem, method)
-        assert np.array_equal(a.controls, b.controls) and a.starts == b.starts and a.status == b.status, method
+        assert np.array_equal(a.controls, b.controls) and a.status == b.status, method
+        retried = (name, method) == ("two-static", "open-cilqg")
+        assert b.starts == a.starts + (2 if retried else 0), method
+        assert (b.inner_iterations > a.inner_iterations) == retried, method
         assert a.blocked_by == b.blocked_by == ("obstacle1" if (name, method) == ("two-static", "open-cilqg")
                                                 else ""), method
 
