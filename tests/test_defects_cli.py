@@ -349,6 +349,13 @@ def test_plan_says_what_of_an_infeasible_plan_a_vehicle_cannot_do(tmp_path, caps
     assert "its speed goes below 0" in out
     rc, out, _ = run_cli(["plan", "dynamic"], capsys)
     assert rc == 0 and "leaves its bounds" not in out and "below 0" not in out
+    # in closed loop: the summary counts the steps commanded within the bounds instead of the plan's control
+    rc, out, _ = run_cli(["validate", path, "--methods", "cilqg", "--episodes", "1", "--jobs", "1",
+                          "--out", tmp_path / "run", "--json"], capsys)
+    limited = json.loads(out)["methods"]["cilqg"]["commands_limited"]
+    assert rc == 0 and 0.2 < limited <= 1.0
+    rc, out, _ = run_cli(["compare", tmp_path / "run"], capsys)
+    assert rc == 0
 
 
 def test_scenarios_format_prints_the_file_format(capsys):

@@ -331,3 +331,19 @@ def test_a_scenario_without_state_constraints_has_no_verdict_and_says_why():
     proposal = {"components": 1, "alpha0": 0.1, "aimed": [], "left_out": 0.0, "pilot": {"episodes": 20}}
     w = weighted_summary(a, (np.arange(3), np.zeros(3), np.zeros(3, int)), 0.98, [], proposal)
     assert w["verdict"] is None and w["no_verdict"] == NO_STATE_CONSTRAINTS
+
+
+def test_limited_commands_counts_the_measured_steps_commanded_beyond_the_bounds():
+    """`stats.limited_commands`: a control at its bound is the planner's own; one beyond it (either
+    input, either side) was limited; steps not measured and failed episodes are left out."""
+    from types import SimpleNamespace
+    from montecarlo.results.stats import limited_commands
+    sc = SimpleNamespace(accel_bounds=(-4.0, 2.0), curvature_bounds=(-0.2, 0.2), wheelbase=2.5)
+    d = float(np.arctan(0.2 * 2.5))
+    control = np.array([[[np.nan, np.nan], [2.0, d], [2.5, 0.0], [0.0, -d - 1e-9]],
+                        [[np.nan, np.nan], [-4.0, -d], [-4.1, 0.0], [9.0, 9.0]],
+                        [[np.nan, np.nan], [9.0, 0.0], [9.0, 0.0], [9.0, 0.0]]])
+    valid = np.array([[False, True, True, True], [False, True, True, False], [False, True, True, True]])
+    ok = np.array([True, True, False])
+    assert limited_commands(ok, valid, control, sc) == pytest.approx(3 / 5)
+    assert limited_commands(np.zeros(3, bool), valid, control, sc) is None

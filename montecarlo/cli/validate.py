@@ -67,6 +67,7 @@ def _cells(s):
         "-" if ev["rate"] is None else f"{_pct(ev['rate'], 1)} [{_pct(ev['lower95'], 1)}, {_pct(ev['upper95'], 1)}]",
         _pct(s["collision_rate"]),
         _pct(s["control_violation_rate"]),
+        "-" if s.get("commands_limited") is None else _pct(s["commands_limited"]),
         nees_txt,
         " / ".join(_num(sm[k], ".1f") for k in ("mean", "p95", "max")),
         _replans(s.get("replans")),
@@ -149,7 +150,8 @@ def _stopping(st, interval=None):
 
 
 _ROW_LABELS = ("episodes", "failed", "max step violation rate", "  worst step / constraint", "episode violation [95%]",
-               "collision rate", "control violation rate", "NEES mean [95% band]", "solve ms mean / p95 / max",
+               "collision rate", "control violation rate", "  commands limited to the bounds",
+               "NEES mean [95% band]", "solve ms mean / p95 / max",
                "replans conv / infeas / recov / maxit / fallback", "  violated steps after each, per step",
                "  share of all violated steps", "  plan from start warm / cold / braking / detour",
                "  plan stops before an obstacle",

@@ -238,6 +238,20 @@ def violations_by_replan(status, state_viol, valid):
     return out
 
 
+def limited_commands(episodes_ok, valid, control, scenario):
+    """The share of the measured steps whose control the closed loop commanded limited to the control
+    bounds (`montecarlo.loop.simulator.command`): the planner's acceleration outside ``accel_bounds``
+    or its steering angle outside the curvature bounds' angles (an infeasible plan's, most likely);
+    None without a measured step."""
+    ok = np.asarray(episodes_ok, bool)
+    valid = np.asarray(valid, bool)[ok]
+    u = np.asarray(control, float)[ok]
+    (amin, amax), (kmin, kmax) = scenario.accel_bounds, scenario.curvature_bounds
+    dmin, dmax = np.arctan(kmin * scenario.wheelbase), np.arctan(kmax * scenario.wheelbase)
+    outside = (u[..., 0] < amin) | (u[..., 0] > amax) | (u[..., 1] < dmin) | (u[..., 1] > dmax)
+    return _fraction(int((outside & valid).sum()), int(valid.sum()))
+
+
 def progress_summary(episodes_ok, valid, episode_steps, dt):
     """How far the measured episodes got: ``{"reached_stop", "time_to_stop_s": {mean, p50, p95}}``.
 
@@ -396,4 +410,5 @@ def arrays_summary(a, p, state_names=None, confidence=0.95, scenario=None):
                                 confidence=confidence))
     if scenario is not None:
         out["progress"] = progress_summary(a["episodes_ok"], a["valid"], scenario.episode_steps, scenario.dt)
+        out["commands_limited"] = limited_commands(a["episodes_ok"], a["valid"], a["control"], scenario)
     return out

@@ -28,8 +28,8 @@ import numpy as np
 
 from .rare import INSUFFICIENT, MAX_RELATIVE_SE, MIN_FAILURE_ESS, is_estimate
 from .sequential import STATE_KEY, sequential_summary
-from .stats import (NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, arrays_summary, progress_summary, rate_intervals, sidak,
-                    summarize)
+from .stats import (NO_STATE_CONSTRAINTS, SUMMARIZE_KEYS, arrays_summary, limited_commands, progress_summary,
+                    rate_intervals, sidak, summarize)
 from ..words import counted
 
 __all__ = ["weighted_summary", "is_weighted", "method_weighted_summary", "run_summary", "ASYMPTOTIC"]
@@ -92,6 +92,7 @@ def run_summary(store, method, meta, scenario, arrays=None):
     # the progress of the episodes as drawn (those the test looked at)
     sel = np.ones(len(a["index"]), bool) if looked is None else np.asarray(a["index"]) < looked
     s["progress"] = progress_summary(a["episodes_ok"][sel], a["valid"][sel], scenario.episode_steps, scenario.dt)
+    s["commands_limited"] = limited_commands(a["episodes_ok"][sel], a["valid"][sel], a["control"][sel], scenario)
     return s
 
 
