@@ -143,16 +143,23 @@ def other_side(problem, states):
         return []
     s, along, lateral = reference_frame(problem, states)
     out = []
-    for i, poly in enumerate(problem.polygons):
-        _, a, lat = reference_frame(problem, poly)
-        margin = float(problem.poly_margin[i])
-        s_in, s_out = a.min() - margin, a.max() + margin
+    for i in range(len(problem.polygons)):
+        _, s_in, s_out, lo, hi = obstacle_extent(problem, i)
         beside = lateral[(along >= s_in) & (along <= s_out)]
         if s[-1] <= s_out or not beside.size:
             continue
-        if lat.min() > 0.0 and beside.max() > lat.max() or lat.max() < 0.0 and beside.min() < lat.min():
+        if lo > 0.0 and beside.max() > hi or hi < 0.0 and beside.min() < lo:
             out.append(i)
     return out
+
+
+def obstacle_extent(problem, i):
+    """``(s, s_in, s_out, lateral_min, lateral_max)``: the reference's arc length at its states, and
+    static obstacle ``i`` in its frame (`reference_frame` of the vertices): where along the reference
+    its margin begins and ends, and how far to either side its polygon reaches (left positive)."""
+    margin = float(problem.poly_margin[i])
+    s, along, lateral = reference_frame(problem, problem.polygons[i])
+    return s, along.min() - margin, along.max() + margin, lateral.min(), lateral.max()
 
 
 def detour_states(problem, i, side, clearance=DETOUR_CLEARANCE):
@@ -161,10 +168,9 @@ def detour_states(problem, i, side, clearance=DETOUR_CLEARANCE):
     reference's arc length: ``(N+1, 4)`` states at the reference speed."""
     ref = problem.ref
     margin = float(problem.poly_margin[i])
-    s, along, lateral = reference_frame(problem, problem.polygons[i])
-    offset = lateral.max() + margin + clearance if side > 0 else lateral.min() - margin - clearance
+    s, s_in, s_out, lo, hi = obstacle_extent(problem, i)
+    offset = hi + margin + clearance if side > 0 else lo - margin - clearance
     ramp = max(DETOUR_RAMP, 4.0 * abs(offset))
-    s_in, s_out = along.min() - margin, along.max() + margin
     shape = _smoothstep((s - s_in + ramp) / ramp) * (1.0 - _smoothstep((s - s_out) / ramp))
     heading = ref[:, 3]
     out = ref.copy()

@@ -333,12 +333,13 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     common = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
               np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
     settings = _settings_by_start(*_settings_key(problem), m, warm)
-    compared = warm or len(starts) > 1  # whether a plan gets past the obstacles decides between starts
+    # whether a plan gets past the obstacles decides between starts (also between a cold solve's retries, N26)
+    compared = warm or len(starts) > 1 or problem.settings.strong_retry
     gates = obstacle_gates(problem)
     nc = n_state_constraints.py_func(common[4])  # the kernel's own count, without a call into numba
     cold = cold_runs(N)  # the cold runs its starts share (notes N29)
 
-    def attempt(U_start, U_alt, from_warm, name, kernel=None, shared=cold, judged=compared):
+    def attempt(U_start, U_alt, from_warm, name, kernel=None, shared=cold):
         """One run of Algorithm 1 from the start ``name`` (with ``settings[from_warm]``, or ``kernel``):
         ``(key, result, X, U, Sigma, blocked, relax, start)``, the least key the best; ``start``: where
         its plan comes from (`PLAN_STARTS`); ``shared``: the cold runs it shares."""
@@ -346,7 +347,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         relax, source = np.empty((N + 1, nc)), np.empty(1, np.int64)
         r = run_plan(x0, U_start, U_alt, *common, settings[from_warm] if kernel is None else kernel, X, U, Sigma,
                      timer, relax, runs=shared, source=source)
-        blocked = blocking_obstacle(problem, X, gates) if judged else None
+        blocked = blocking_obstacle(problem, X, gates) if compared else None
         return _start_key(r, blocked), r, X, U, Sigma, blocked, relax, _FROM_COLD_RUN.get(int(source[0]), name)
 
     runs = [attempt(*start) for start in starts]
@@ -397,34 +398,21 @@ def strong_retry(problem, runs, gates, attempt, cold, u_lo, u_hi):
     that stalled in front of the obstacle, or never had a start on the reference's side.  Two more
     attempts, whose phase I drops ``t`` to ``t0/mu`` where ``t0`` makes no headway (``cold``: the solve's
     kernel settings; each with cold runs of its own), start from zero controls and from the reference
-    followed by `guess.track` (a detour of no offset).  Returns ``runs`` and the retries, each keyed by
-    whether it gets past; a retry that does not get past on the reference's side is kept out of the
-    choice (its iterations and time count, like every start's)."""
-    N, X = problem.horizon, min(runs, key=lambda run: run[0])[2]
-    if blocking_obstacle(problem, X, gates) is None and not other_side(problem, X):
+    followed by `guess.track` (a detour of no offset).  Returns ``runs`` and the retries; a retry that
+    does not get past on the reference's side is kept out of the choice (its iterations and time
+    count, like every start's).  (``runs`` are keyed by whether they get past: `solve`'s ``compared``.)"""
+    N, best = problem.horizon, min(runs, key=lambda run: run[0])
+    if best[5] is None and not other_side(problem, best[2]):
         return runs
     along = track(np.ascontiguousarray(problem.x0, float), np.ascontiguousarray(problem.ref, float),
                   np.zeros((N, NU)), u_lo, u_hi, float(problem.dt), float(problem.wheelbase),
                   np.empty((N + 1, NX)), np.empty((N, NU)))[1]
     t = cold.t0 / cold.mu
     strong = cold._replace(t_strong=t, t_strong_cold=t)
-    retries = [attempt(U, _NO_START, False, name, strong, cold_runs(N), True)
+    retries = [attempt(U, _NO_START, False, name, strong, cold_runs(N))
                for U, name in ((np.zeros((N, NU)), "cold"), (along, "detour"))]
-    out = _judged(problem, runs, gates)
-    for key, r, X, *rest in retries:
-        discarded = key[1] or bool(other_side(problem, X))
-        out.append((_start_key(r, rest[2], discarded), r, X, *rest))
-    return out
-
-
-def _judged(problem, runs, gates):
-    """`solve`'s ``runs`` each keyed by whether its plan gets past the obstacles (a solve of one start
-    does not judge it)."""
-    judged = []
-    for key, r, X, *rest in runs:
-        blocked = blocking_obstacle(problem, X, gates)
-        judged.append((_start_key(r, blocked), r, X, rest[0], rest[1], blocked, *rest[3:]))
-    return judged
+    return runs + [(_start_key(r, blocked, blocked is not None or bool(other_side(problem, X))), r, X, U, Sigma,
+                    blocked, relax, start) for _, r, X, U, Sigma, blocked, relax, start in retries]
 
 
 def not_refinable(method, max_constraint, relaxation):

@@ -316,11 +316,14 @@ def test_two_static_open_cilqg_reports_that_it_stops_before_the_gap():
         assert not plan.blocked and plan.starts == 1, method
 
 
-def _two_static_with_horizon(N, strong_retry=True):
-    import re
+def _two_static(strong_retry=True, horizon=50, heading=0.0):
+    """two-static with another ``horizon`` or initial ``heading``, and (``strong_retry=False``) without
+    the cold solve's retries."""
     from scenarios.loader import loads
-    text = re.sub(r"^horizon = 50 ", f"horizon = {N} ", open(load("two-static").source).read(), flags=re.M)
-    problem = loads(text, f"<two-static, horizon {N}>").problem()
+    text = open(load("two-static").source).read()
+    text = text.replace("horizon = 50 ", f"horizon = {horizon} ", 1)
+    text = text.replace("mean = [0.0, 0.0, 6.0, 0.0]", f"mean = [0.0, 0.0, 6.0, {heading}]")
+    problem = loads(text, f"<two-static, horizon {horizon}, heading {heading}>").problem()
     return problem if strong_retry else without_retry(problem)
 
 
@@ -328,24 +331,16 @@ def test_a_cold_solve_whose_phase_i_stalls_in_the_gap_is_retried_with_a_stronger
     """Notes N26 (`problem.strong_retry`): with a 300-step horizon, phase I from zero controls stalls
     in two-static's gap at t0 and is given up, and the braking start converges in front of
     obstacle1.  The retry, whose phase I drops t to t0/mu, gets through at speed."""
-    before = solve(_two_static_with_horizon(300, strong_retry=False), "cilqg")
+    before = solve(_two_static(strong_retry=False, horizon=300), "cilqg")
     assert before.status == "converged" and before.blocked_by == "obstacle1"
     assert before.start == "braking" and before.starts == 1 and before.states[-1, 0] < 25.0
-    problem = _two_static_with_horizon(300)
+    problem = _two_static(horizon=300)
     plan = solve(problem, "cilqg")
     assert plan.status == "converged" and not plan.blocked and plan.max_constraint < 0.0
     assert plan.starts == 3 and plan.start in ("cold", "detour")   # the retries from zero controls, the reference
     assert plan.states[-1, 0] > 0.95 * problem.ref[-1, 0] and plan.states[:, 2].min() > 4.5
     assert plan.cost < 1e-2 * before.cost
     assert plan.cost == pytest.approx(tracking_cost_numpy(problem, plan.states, plan.controls), rel=1e-12)
-
-
-def _two_static_heading(theta, strong_retry=True):
-    from scenarios.loader import loads
-    text = open(load("two-static").source).read()
-    text = text.replace("mean = [0.0, 0.0, 6.0, 0.0]", f"mean = [0.0, 0.0, 6.0, {theta}]")
-    problem = loads(text, f"<two-static, heading {theta}>").problem()
-    return problem if strong_retry else without_retry(problem)
 
 
 def test_other_side_tells_a_path_that_passes_an_obstacle_away_from_the_reference():
@@ -368,8 +363,8 @@ def test_a_start_heading_away_from_the_reference_is_retried_from_the_reference(m
     and the cold plan stays there (the barrier keeps it on that side: cost over 1,000).  The retry
     from the reference itself, followed by `guess.track`, goes through the gap."""
     from cilqg.guess import other_side
-    before = solve(_two_static_heading(0.4, strong_retry=False), method)
-    problem = _two_static_heading(0.4)
+    before = solve(_two_static(strong_retry=False, heading=0.4), method)
+    problem = _two_static(heading=0.4)
     assert other_side(problem, before.states) == [0] and before.cost > 1000.0
     plan = solve(problem, method)
     assert other_side(problem, plan.states) == [] and not plan.blocked

@@ -63,6 +63,7 @@ def _run(scenario, streams, method, result, on_step, keep_plans):
     ekf = BicycleEKF(scenario)
     s_start = scenario.reference.project(world.x[:2])
     previous, previous_states = None, None
+    bounds = sim.command_bounds(scenario)
     for k in range(scenario.episode_steps):
         offsets = sim.observe_obstacles(scenario, world, streams)
         problem = scenario.problem(ekf.mean, ekf.P, world.t, offsets)
@@ -78,7 +79,7 @@ def _run(scenario, streams, method, result, on_step, keep_plans):
             controls = _fallback_controls(scenario, previous)
         previous, previous_states = controls, None if fallback else plan.states
         u = controls[0].copy()
-        sent = sim.command(scenario, u)   # within the control bounds
+        sent = sim.command(scenario, u, bounds)   # within the control bounds
         world, applied = sim.advance(scenario, world, sent, streams)
         y = sim.sense(scenario, world, streams)
         ekf.step(sent, y)

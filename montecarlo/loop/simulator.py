@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cilqg.chance import control_chance_constraint
 from cilqg.geometry import oriented_box, polygon_signed_distance, polygons_overlap
 from cilqg.model import curvature, measure, step
 
@@ -69,15 +70,22 @@ def non_reversing(accel, speed, dt):
     return max(accel, -max(speed, 0.0) / dt)
 
 
-def command(scenario, u):
+def command_bounds(scenario):
+    """``(lo, hi)`` of the command ``u = [a, delta]`` the vehicle can be given: the control bounds
+    untightened (`cilqg.chance.control_chance_constraint` at ``z = 0``; the steering angle's are the
+    angles of ``curvature_bounds``)."""
+    return control_chance_constraint(scenario.accel_bounds, scenario.curvature_bounds, np.zeros((2, 2)), 0.0,
+                                     scenario.wheelbase)
+
+
+def command(scenario, u, bounds=None):
     """The command the vehicle is given for the planner's control ``u = [a, delta]``: each input
-    limited to its control bounds (the acceleration to ``accel_bounds``, the steering angle to the
-    angles of ``curvature_bounds``).  A plan the planner could not make feasible may ask for more than
-    the vehicle can be commanded; within the bounds the command is ``u`` itself, bit for bit.  The
-    actuator noise then acts on the command (`advance`), so the applied input can still leave them."""
-    (amin, amax), (kmin, kmax) = scenario.accel_bounds, scenario.curvature_bounds
-    L = scenario.wheelbase
-    return np.array([min(max(u[0], amin), amax), min(max(u[1], np.arctan(kmin * L)), np.arctan(kmax * L))])
+    limited to its `command_bounds` (``bounds``, if already at hand).  A plan the planner could not
+    make feasible may ask for more than the vehicle can be commanded; within the bounds the command
+    is ``u`` itself, bit for bit.  The actuator noise then acts on the command (`advance`), so the
+    applied input can still leave them."""
+    lo, hi = command_bounds(scenario) if bounds is None else bounds
+    return np.minimum(np.maximum(u, lo), hi)
 
 
 def advance(scenario, world, u, streams):

@@ -11,6 +11,8 @@ from scipy.stats import beta, chi2
 
 from cilqg.problem import PLAN_STARTS  # where a replan's plan comes from; "" in a fallback, not counted
 
+from ..loop.simulator import command_bounds
+
 _SIDES = ("two", "upper", "lower")
 #: Why a method of a scenario without obstacles has no verdict: it has no state chance constraint.
 NO_STATE_CONSTRAINTS = "no state constraint to test (the scenario has no obstacle)"
@@ -240,15 +242,13 @@ def violations_by_replan(status, state_viol, valid):
 
 def limited_commands(episodes_ok, valid, control, scenario):
     """The share of the measured steps whose control the closed loop commanded limited to the control
-    bounds (`montecarlo.loop.simulator.command`): the planner's acceleration outside ``accel_bounds``
-    or its steering angle outside the curvature bounds' angles (an infeasible plan's, most likely);
-    None without a measured step."""
+    bounds (`montecarlo.loop.simulator.command`: outside its `command_bounds`; an infeasible plan's,
+    most likely); None without a measured step."""
     ok = np.asarray(episodes_ok, bool)
     valid = np.asarray(valid, bool)[ok]
     u = np.asarray(control, float)[ok]
-    (amin, amax), (kmin, kmax) = scenario.accel_bounds, scenario.curvature_bounds
-    dmin, dmax = np.arctan(kmin * scenario.wheelbase), np.arctan(kmax * scenario.wheelbase)
-    outside = (u[..., 0] < amin) | (u[..., 0] > amax) | (u[..., 1] < dmin) | (u[..., 1] > dmax)
+    lo, hi = command_bounds(scenario)
+    outside = ((u < lo) | (u > hi)).any(axis=-1)
     return _fraction(int((outside & valid).sum()), int(valid.sum()))
 
 
