@@ -531,8 +531,10 @@ def test_dask_lost_all_workers_says_so_and_stops(scenario_file, tmp_path, capsys
             if n_done == 1:
                 cluster.scale(0)
 
+        # more episodes than the one worker gets through while it is retired (40 raced to the end on a
+        # fresh clone: the retirement takes longer than the rest of a short campaign)
         with pytest.raises(CampaignAborted) as info:
-            run_campaign(scenario_file, "gbsp", 40, None, 0, out, backend="dask", scheduler=address,
+            run_campaign(scenario_file, "gbsp", 1000, None, 0, out, backend="dask", scheduler=address,
                          on_workers_lost="stop:1", progress=False, on_episode=lose_the_workers)
     err = capsys.readouterr().err
     assert f"Dask: lost all workers: the scheduler {address} has none; stopping in 1 s" in err
@@ -540,7 +542,7 @@ def test_dask_lost_all_workers_says_so_and_stops(scenario_file, tmp_path, capsys
     assert "WorkersLost" in msg
     assert msg.endswith(f"resume with: cilqg validate {scenario_file} --resume --out {out} --backend dask "
                         f"--scheduler {address} --on-workers-lost stop:1")
-    assert 0 < len(rows(out)[0]) < 40
+    assert 0 < len(rows(out)[0]) < 1000
 
 
 @pytest.mark.parametrize("flags, needle", [
