@@ -108,7 +108,7 @@ def _copy(dst, src):
 
 
 @njit
-def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbase, mode, Sigma, dSigma_dv):
+def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelbase, clamp, mode, Sigma, dSigma_dv):
     """Algorithm 2 (Variance Propagation): ``Sigma[k]`` for ``k = 0..N`` along the nominal ``(X, U)``.
 
     for k = 0 .. N-1:
@@ -130,8 +130,9 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
         dSigma^p = A dSigma^m A^T + A' Sigma^m A^T + A Sigma^m A'^T + W' Sigma_w W^T + W Sigma_w W'^T
         dSigma^m = (I - K H) dSigma^p (I - K H)^T + K dR K^T,   dR = 2 v Sigma_v
 
-    (at the optimal gain the Joseph form is stationary in ``K``).  Returns False if an innovation
-    covariance was singular.
+    (at the optimal gain the Joseph form is stationary in ``K``).  ``clamp = sigma_a > 0``: the
+    Jacobians are those of the mean motion under the truth's clamp (`model.jacobians_at`, notes N30).
+    Returns False if an innovation covariance was singular.
     """
     N = U.shape[0]
     ok = True
@@ -155,8 +156,8 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     _store(Sigma, 0, Sm)
     for k in range(N):
         v, th, a, delta = X[k, 2], X[k, 3], U[k, 0], U[k, 1]
-        jacobians_at(v, th, a, delta, dt, wheelbase, A1, B1, W1, 0)
-        speed_jacobians(v, th, a, delta, dt, wheelbase, dA, dW)
+        jacobians_at(v, th, a, delta, dt, wheelbase, clamp, A1, B1, W1, 0)
+        speed_jacobians(v, th, a, delta, dt, wheelbase, clamp, dA, dW)
         a_k = motion_entries(A1, 0)
         kalman_prior(Sm, a_k, W, sigma_w, Sp, t1, t3, t2)
         tangent_prior(Sm, dSm, a_k, dA, W, dW, sigma_w, dSp, t1, t3)
@@ -179,14 +180,15 @@ def variance_propagation(X, U, Sigma0, sigma_w, sigma_v, meas_floor, dt, wheelba
     return ok
 
 
-def covariance_along(problem, states, controls, mode):
+def covariance_along(problem, states, controls, mode, clamp=0.0):
     """Algorithm 2 (`variance_propagation`) in covariance ``mode`` along any plan ``(states, controls)``
-    of ``problem`` (a `cilqg.problem.Problem`), from its initial belief: ``Sigma (N+1, 4, 4)``."""
+    of ``problem`` (a `cilqg.problem.Problem`), from its initial belief: ``Sigma (N+1, 4, 4)`` (``clamp``:
+    `model.jacobians_at`)."""
     Sigma = np.empty((problem.horizon + 1, NX, NX))
     variance_propagation(np.ascontiguousarray(states, float), np.ascontiguousarray(controls, float),
                          np.ascontiguousarray(problem.cov0, float), np.ascontiguousarray(problem.sigma_w, float),
                          np.ascontiguousarray(problem.sigma_v, float), float(problem.meas_floor), float(problem.dt),
-                         float(problem.wheelbase), int(mode), Sigma, np.empty_like(Sigma))
+                         float(problem.wheelbase), float(clamp), int(mode), Sigma, np.empty_like(Sigma))
     return Sigma
 
 
@@ -196,7 +198,8 @@ def tangent_prior(S, dS, a, dA, W, dW, sigma_w, out, t1, t3):
 
     ``A`` (its entries ``a``), ``dA`` of `model.jacobians_at` and `model.speed_jacobians`: ``dA`` is zero but for rows 0
     and 1 of columns 2 and 3, so ``dA (S A^T)`` and its transpose have their terms there alone
-    (in the order of the dense sum ``sum_k dA[i, k] t1[k, j] + dA[j, k] t1[k, i]``, bit for bit).
+    (in the order of the dense sum ``sum_k dA[i, k] t1[k, j] + dA[j, k] t1[k, i]``, bit for bit), and, under
+    the clamp (notes N30), for ``dA[2, 2]`` and ``dA[3, 2]``, added after them.
     """
     motion_sandwich(a, dS, out, t1)
     times_motion_transpose(S, a, t1)  # t1 = S A^T
@@ -209,6 +212,13 @@ def tangent_prior(S, dS, a, dA, W, dW, sigma_w, out, t1, t3):
             s = 0.0 + di2 * t1[2, j] + di3 * t1[3, j]
             out[i, j] += s
             out[j, i] += s
+    for i in range(2, NX):       # + the clamp's dA[2, 2], dA[3, 2] (zero without it)
+        di2 = dA[i, 2]
+        if di2 != 0.0:
+            for j in range(NX):
+                s = di2 * t1[2, j]
+                out[i, j] += s
+                out[j, i] += s
     for i in range(NX):          # t3 = W Sigma_w
         for j in range(NW):
             s = 0.0

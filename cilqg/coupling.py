@@ -26,7 +26,7 @@ from .jit import njit
 from .belief import COV_CLOSED, COV_PRIOR, covariance_along, kalman_prior, kalman_update_call
 from .chance import chance_constraint, state_constraints_call
 from .linalg import is_diagonal, motion_entries
-from .model import NU, NW, NX, jacobians_at, measurement_covariance_at_speed
+from .model import NU, NW, NX, clamped_acceleration, jacobians_at, measurement_covariance_at_speed
 
 NS = 10                                   # packed covariance: the upper triangle of a 4x4
 NZ = NX + NS                              # the state augmented with it
@@ -43,17 +43,17 @@ def step_scratch():
 
 
 @njit
-def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, floor, out, K1, K2, A, scratch):
+def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, clamp, sigma_w, sigma_v, floor, out, K1, K2, A, scratch):
     """Algorithm 2's step from the covariance ``S`` the constraints use at step ``k`` to the next, ``out``.
 
     COV_CLOSED: prior then the update at ``v_{k+1} = v + a T``.  COV_PRIOR: ``S`` is a prior; the
     update at ``v`` comes first (not at ``first``, where ``S`` is the initial belief), then the prior.
     COV_OPEN: the prior only.  ``K1``/``K2`` receive the gains of the updates before and after the
     prior (zero where there is none), ``A`` the Jacobian.  Returns False if an update was singular.
-    ``scratch`` is `step_scratch`'s.
+    ``scratch`` is `step_scratch`'s; ``clamp``: `model.jacobians_at` (notes N30).
     """
     A1, B1, W1, blk, t3 = scratch
-    jacobians_at(v, th, a, de, dt, wheelbase, A1, B1, W1, 0)
+    jacobians_at(v, th, a, de, dt, wheelbase, clamp, A1, B1, W1, 0)
     A[:] = A1[0]
     Sm, R, IKH, Sd, Sinv, t4, krk, Sp = blk[0], blk[1], blk[2], blk[3], blk[4], blk[5], blk[6], blk[7]
     K1[:] = 0.0
@@ -66,13 +66,13 @@ def belief_step(S, v, th, a, de, first, mode, dt, wheelbase, sigma_w, sigma_v, f
     kalman_prior(Sm, motion_entries(A1, 0), W1[0], sigma_w, Sp, t4, t3, krk)
     out[:] = Sp
     if mode == COV_CLOSED:
-        measurement_covariance_at_speed(v + a * dt, sigma_v, floor, R)
+        measurement_covariance_at_speed(v + clamped_acceleration(a, v, dt, clamp)[0] * dt, sigma_v, floor, R)
         ok = kalman_update_call(Sp, R, out, K2, IKH, Sd, Sinv, t4, krk, diagonal) and ok
     return ok
 
 
 @njit
-def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, T, D):
+def linearize_belief(X, U, Sigma, mode, dt, wheelbase, clamp, sigma_w, sigma_v, floor, T, D):
     """``T[k]`` ``(10, 10)`` and ``D[k]`` ``(10, 6)`` of ``ds_{k+1} = T_k ds_k + D_k [dx_k; du_k]`` along the
     nominal ``(X, U)`` with its covariances ``Sigma`` (Algorithm 2 in ``mode``)."""
     K1, K2, A, M, tmp = np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), \
@@ -80,7 +80,7 @@ def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, 
     Sp, Sm = np.empty((NX, NX)), np.empty((NX, NX))
     q, scratch = np.empty(4), step_scratch()
     for k in range(U.shape[0]):
-        belief_step(Sigma[k], X[k, 2], X[k, 3], U[k, 0], U[k, 1], k == 0, mode, dt, wheelbase, sigma_w, sigma_v,
+        belief_step(Sigma[k], X[k, 2], X[k, 3], U[k, 0], U[k, 1], k == 0, mode, dt, wheelbase, clamp, sigma_w, sigma_v,
                     floor, Sp, K1, K2, A, scratch)
         for i in range(NX):                               # M = (I - K2) A (I - K1)
             for j in range(NX):
@@ -104,11 +104,11 @@ def linearize_belief(X, U, Sigma, mode, dt, wheelbase, sigma_w, sigma_v, floor, 
         for c in range(4):                                # columns v, theta (states 2, 3), a, delta (controls)
             h = FD_STEP * max(1.0, abs(q[c]))
             q[c] += h
-            belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, sigma_w, sigma_v, floor,
-                        Sp, K1, K2, tmp, scratch)
+            belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, clamp, sigma_w, sigma_v,
+                        floor, Sp, K1, K2, tmp, scratch)
             q[c] -= 2.0 * h
-            belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, sigma_w, sigma_v, floor,
-                        Sm, K1, K2, tmp, scratch)
+            belief_step(Sigma[k], q[0], q[1], q[2], q[3], k == 0, mode, dt, wheelbase, clamp, sigma_w, sigma_v,
+                        floor, Sm, K1, K2, tmp, scratch)
             q[c] += h
             col = c + 2
             for n in range(NS):
@@ -205,17 +205,18 @@ def constraint_gradient(Ga, T, D, lam, grad_x, grad_u):
         adj[:] = nxt
 
 
-def first_order_model(problem, X, U, mode, z):
+def first_order_model(problem, X, U, mode, z, clamp=0.0):
     """The first-order model of `problem` (a `cilqg.problem.Problem`) along the plan ``(X, U)``, with
-    the belief of covariance ``mode`` and tightening factor ``z`` (0: none): ``(Sigma, T, D, Ga, ma)``,
+    the belief of covariance ``mode``, tightening factor ``z`` (0: none) and the motion's ``clamp``
+    (`model.jacobians_at`): ``(Sigma, T, D, Ga, ma)``,
     Algorithm 2 (`belief.covariance_along`), its linearization (`linearize_belief`; zeros without a
     tightening) and the constraints (`augmented_constraints`, no back-off)."""
     N, nc = U.shape[0], len(problem.constraint_names())
     X, U = np.ascontiguousarray(X, float), np.ascontiguousarray(U, float)
-    Sigma = covariance_along(problem, X, U, mode)
+    Sigma = covariance_along(problem, X, U, mode, clamp)
     T, D = np.zeros((N, NS, NS)), np.zeros((N, NS, NX + NU))
     if z > 0.0:
-        linearize_belief(X, U, Sigma, mode, float(problem.dt), float(problem.wheelbase),
+        linearize_belief(X, U, Sigma, mode, float(problem.dt), float(problem.wheelbase), float(clamp),
                          np.ascontiguousarray(problem.sigma_w, float), np.ascontiguousarray(problem.sigma_v, float),
                          float(problem.meas_floor), T, D)
     Ga, ma = np.empty((N + 1, nc, NZ)), np.empty((N + 1, nc))

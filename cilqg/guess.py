@@ -35,10 +35,10 @@ INSET = 1e-3  # the controls stay this share of the bound's range inside it: a b
 
 
 @njit
-def track(x0, Xr, Ur, u_lo, u_hi, dt, wheelbase, X, U):
+def track(x0, Xr, Ur, u_lo, u_hi, dt, wheelbase, clamp, X, U):
     """Roll the model out from ``x0`` under the feedback law of the module docstring following the
     states ``Xr`` (N+1, 4) with feedforward controls ``Ur`` (N, 2); the controls into ``U``, the
-    rollout into ``X`` (`model.advance`, no row views); returns ``(X, U)``."""
+    rollout into ``X`` (`model.advance` with ``clamp``, no row views); returns ``(X, U)``."""
     for a in range(NX):
         X[0, a] = x0[a]
     for k in range(U.shape[0]):
@@ -54,7 +54,7 @@ def track(x0, Xr, Ur, u_lo, u_hi, dt, wheelbase, X, U):
         for i, want in ((0, acc), (1, np.arctan(wheelbase * kappa))):  # strictly inside the bounds
             inset = INSET * (u_hi[i] - u_lo[i])
             U[k, i] = min(max(want, u_lo[i] + inset), u_hi[i] - inset)
-        advance(X, U, k, dt, wheelbase)
+        advance(X, U, k, dt, wheelbase, clamp)
     return X, U
 
 
@@ -77,25 +77,27 @@ def margins_entered(points, verts, nv, margin):
 
 
 @njit
-def _in_the_way(x0, ref, verts, nv, margin, dt, wheelbase):
+def _in_the_way(x0, ref, verts, nv, margin, dt, wheelbase, clamp):
     """`obstacles_in_the_way` on arrays, in one call: the zero-control rollout enters polygon ``i``
     and the reference its margin (steps 1..N)."""
     N = ref.shape[0] - 1
     X = np.empty((N + 1, NX))
-    rollout(x0, np.zeros((N, 2)), dt, wheelbase, X)
+    rollout(x0, np.zeros((N, 2)), dt, wheelbase, clamp, X)
     return margins_entered(ref[1:], verts, nv, margin) & margins_entered(X[1:], verts, nv, np.zeros_like(margin))
 
 
-def obstacles_in_the_way(problem):
+def obstacles_in_the_way(problem, clamp=0.0):
     """Indices of the static obstacles whose margin the reference runs into and whose polygon the
     zero-control rollout from the belief mean heads straight at (steps ``k = 1..N``): the cold start
     of the symmetric trap.  (A reference that only grazes a margin, beside a polygon the rollout
-    misses, is an ordinary problem: the barrier pushes it to the free side.)"""
+    misses, is an ordinary problem: the barrier pushes it to the free side.)  ``clamp``: the method's
+    motion (`model.advance`)."""
     if not len(problem.polygons):
         return []
     obs = problem.obstacle_arrays()
     hit = _in_the_way(np.ascontiguousarray(problem.x0, float), np.ascontiguousarray(problem.ref, float),
-                      obs.poly_verts, obs.poly_nv, obs.poly_margin, float(problem.dt), float(problem.wheelbase))
+                      obs.poly_verts, obs.poly_nv, obs.poly_margin, float(problem.dt), float(problem.wheelbase),
+                      float(clamp))
     return [int(i) for i in np.flatnonzero(hit)]
 
 
@@ -180,20 +182,21 @@ def detour_states(problem, i, side, clearance=DETOUR_CLEARANCE):
     return out
 
 
-def detours(problem, u_lo, u_hi, z=0.0, cov_mode=COV_NONE):
+def detours(problem, u_lo, u_hi, z=0.0, cov_mode=COV_NONE, clamp=0.0):
     """The detour starts of the obstacles in the way (`obstacles_in_the_way`): for each, the controls
     of `track` following `detour_states` on its left and on its right; an empty list for an
     ordinary problem.  The clearance is ``DETOUR_CLEARANCE`` plus ``z`` lateral standard deviations
     of the method's belief (``cov_mode``, Algorithm 2 along the zero-control rollout) at the end
-    of the horizon: room for the chance constraint's tightening."""
-    ahead = obstacles_in_the_way(problem)
+    of the horizon: room for the chance constraint's tightening.  ``clamp``: the method's motion
+    (`model.advance`)."""
+    ahead = obstacles_in_the_way(problem, clamp)
     if not ahead:
         return []
     N = problem.horizon
     x0 = np.ascontiguousarray(problem.x0, float)
     X, U = np.empty((N + 1, NX)), np.zeros((N, 2))
-    rollout(x0, U, float(problem.dt), float(problem.wheelbase), X)
-    Sigma = covariance_along(problem, X, U, cov_mode)
+    rollout(x0, U, float(problem.dt), float(problem.wheelbase), float(clamp), X)
+    Sigma = covariance_along(problem, X, U, cov_mode, clamp)
     n = np.array([-np.sin(X[-1, 3]), np.cos(X[-1, 3])])
     clearance = DETOUR_CLEARANCE + z * float(np.sqrt(max(n @ Sigma[-1, :2, :2] @ n, 0.0)))
     starts = []
@@ -201,7 +204,7 @@ def detours(problem, u_lo, u_hi, z=0.0, cov_mode=COV_NONE):
         for side in (1, -1):
             Xr = np.ascontiguousarray(detour_states(problem, i, side, clearance))
             starts.append(track(x0, Xr, np.zeros((N, 2)), u_lo, u_hi, float(problem.dt), float(problem.wheelbase),
-                                np.empty((N + 1, NX)), np.empty((N, 2)))[1])
+                                float(clamp), np.empty((N + 1, NX)), np.empty((N, 2)))[1])
     return starts
 
 

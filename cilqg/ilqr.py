@@ -145,10 +145,10 @@ def max_constraint(X, U, cons):
 
 
 @njit
-def linearize(X, U, dt, wheelbase, A, B, W):
+def linearize(X, U, dt, wheelbase, clamp, A, B, W):
     """``A_k, B_k`` (and ``W_k``) along the nominal, `eq:linearize` / `eq:coefficient`."""
     for k in range(U.shape[0]):
-        jacobians_at(X[k, 2], X[k, 3], U[k, 0], U[k, 1], dt, wheelbase, A, B, W, k)
+        jacobians_at(X[k, 2], X[k, 3], U[k, 0], U[k, 1], dt, wheelbase, clamp, A, B, W, k)
 
 
 @njit(inline='always')
@@ -308,17 +308,18 @@ def feedback_control(X, U, kff, Kfb, alpha, k, Xn, Un):
 
 
 @njit
-def forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, Xn, Un):
+def forward_pass(x0, X, U, kff, Kfb, alpha, dt, wheelbase, clamp, Xn, Un):
     """Roll out ``u_k = u_bar_k + alpha k_k + K_k (x_k - x_bar_k)`` (notes N15)."""
     for a in range(NX):
         Xn[0, a] = x0[a]
     for k in range(U.shape[0]):
         feedback_control(X, U, kff, Kfb, alpha, k, Xn, Un)
-        advance(Xn, Un, k, dt, wheelbase)
+        advance(Xn, Un, k, dt, wheelbase, clamp)
 
 
 @njit(inline='always')
-def forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, dt, wheelbase, stop_infeasible, Xn, Un):
+def forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, dt, wheelbase, clamp, stop_infeasible, Xn,
+                 Un):
     """`forward_pass` fused with `evaluate` of the new plan: ``(J, cmax)`` of ``(Xn, Un)``.
 
     Each step's terms are added as soon as ``xn_k`` and ``u_k`` are known, in `evaluate`'s order, so
@@ -338,14 +339,14 @@ def forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, dt, whee
         J, cmax = control_cost(J, cmax, Un, k, Rm, cons, penalty)
         if stop_infeasible and cmax >= 0.0:
             return J, cmax
-        advance(Xn, Un, k, dt, wheelbase)
+        advance(Xn, Un, k, dt, wheelbase, clamp)
     J = tracking_cost(J, Xn, N, ref, Qk)
     return state_constraint_cost(J, cmax, Xn, N, cons, penalty)
 
 
 @njit
-def line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, cons, penalty, dt, wheelbase, max_steps,
-                Xn, Un):
+def line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, cons, penalty, dt, wheelbase, clamp,
+                max_steps, Xn, Un):
     """Backtracking on ``alpha = 1, 1/2, ...`` (the paper's ``u_bar := alpha u*``, notes N15).
 
     A step is accepted when the constraint-augmented cost decreases (Armijo, 1e-4 of the predicted
@@ -356,8 +357,8 @@ def line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, cons, penalt
     alpha = 1.0
     keep_feasible = penalty.mode == BARRIER and cmax < 0.0
     for _ in range(max_steps):
-        Jn, cn = forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, dt, wheelbase, keep_feasible,
-                              Xn, Un)
+        Jn, cn = forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, dt, wheelbase, clamp,
+                              keep_feasible, Xn, Un)
         predicted = -(alpha * dV1 + alpha * alpha * dV2)
         if np.isfinite(Jn) and Jn < J - 1e-4 * max(predicted, 0.0) and (cn < 0.0 or not keep_feasible):
             return True, Jn, cn, alpha

@@ -115,7 +115,7 @@ def recover(x0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings, X, U, Sigm
         for i in range(NU):
             inset = RECOVERY_INSET * (u_hi[i] - u_lo[i])
             Ur[k, i] = min(max(Ur[k, i], u_lo[i] + inset), u_hi[i] - inset)
-    rollout(x0, Ur, settings.dt, settings.wheelbase, Xr)
+    rollout(x0, Ur, settings.dt, settings.wheelbase, settings.clamp, Xr)
     belief_and_constraints(Xr, Ur, belief, obstacles, settings, Sr, cons, work, timer)
     G, m, gamma = cons.G, cons.m, cons.gamma
     for k in range(1, N + 1):

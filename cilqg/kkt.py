@@ -29,7 +29,7 @@ from scipy.optimize import nnls
 
 from .coupling import constraint_gradient, first_order_model
 from .model import NU, NX, jacobians, rollout
-from .problem import control_bounds, get_method
+from .problem import control_bounds, get_method, motion_clamp
 
 __all__ = ["KKTResult", "kkt_residual", "reduced_gradient"]
 
@@ -69,8 +69,9 @@ def kkt_residual(problem, method, controls, active=1e-2):
     U = np.ascontiguousarray(controls, float)
     N = U.shape[0]
     X = np.empty((N + 1, NX))
-    rollout(np.ascontiguousarray(problem.x0, float), U, float(problem.dt), float(problem.wheelbase), X)
-    jac = [jacobians(X[k], U[k], dt=problem.dt, wheelbase=problem.wheelbase) for k in range(N)]
+    clamp = motion_clamp(problem, m)
+    rollout(np.ascontiguousarray(problem.x0, float), U, float(problem.dt), float(problem.wheelbase), clamp, X)
+    jac = [jacobians(X[k], U[k], dt=problem.dt, wheelbase=problem.wheelbase, clamp=clamp) for k in range(N)]
     A, B = np.array([j[0] for j in jac]), np.array([j[1] for j in jac])
     gx = np.zeros((N + 1, NX))
     for k in range(N + 1):
@@ -78,7 +79,7 @@ def kkt_residual(problem, method, controls, active=1e-2):
     grad_J = reduced_gradient(A, B, gx, 2.0 * U @ problem.R.T)
 
     nc = len(problem.constraint_names())
-    _, T, D, Ga, ma = first_order_model(problem, X, U, m.covariance, float(problem.z) if m.tighten else 0.0)
+    _, T, D, Ga, ma = first_order_model(problem, X, U, m.covariance, float(problem.z) if m.tighten else 0.0, clamp)
     c = np.einsum("kia,ka->ki", Ga[:, :, :NX], X) + ma      # Algorithm 3's values along the plan
     rows, worst = [], float(c[1:].max())
     px, pu, one = np.empty((N + 1, NX)), np.empty((N, NU)), np.zeros((N + 1, nc))

@@ -56,51 +56,52 @@ def sandwich_noise(W, S, out, tmp):
 
 
 #: The entries of a motion Jacobian (`model.jacobians_at`) that are not those of the identity: the
-#: position's change with speed and heading, and the heading's with speed.  Its speed tangent
-#: (`model.speed_jacobians`) is zero but for the first four.  The products below take them as the
-#: tuple ``a = (a02, a03, a12, a13, a32)`` of `motion_entries`.
-MOTION_ENTRIES = ((0, 2), (0, 3), (1, 2), (1, 3), (3, 2))
+#: position's change with speed and heading, the speed's with itself (1 but under the clamp of notes
+#: N30, where it is ``Phi(z)``) and the heading's with speed.  Its speed tangent
+#: (`model.speed_jacobians`) is zero but for the first four (and, under the clamp, ``(2, 2)``, ``(3, 2)``).
+#: The products below take them as the tuple ``a = (a02, a03, a12, a13, a22, a32)`` of `motion_entries`.
+MOTION_ENTRIES = ((0, 2), (0, 3), (1, 2), (1, 3), (2, 2), (3, 2))
 
 
 @njit(inline='always')
 def motion_entries(A, k):
     """The entries `MOTION_ENTRIES` of the motion Jacobian ``A[k]``, as the tuple the products take."""
-    return A[k, 0, 2], A[k, 0, 3], A[k, 1, 2], A[k, 1, 3], A[k, 3, 2]
+    return A[k, 0, 2], A[k, 0, 3], A[k, 1, 2], A[k, 1, 3], A[k, 2, 2], A[k, 3, 2]
 
 
 @njit(inline='always')
 def motion_times(a, M, out):
     """``out = A M`` for ``M (4, 4)`` and the motion Jacobian ``A`` of the entries ``a``."""
-    a02, a03, a12, a13, a32 = a
+    a02, a03, a12, a13, a22, a32 = a
     for j in range(NX):
         m0, m1, m2, m3 = M[0, j], M[1, j], M[2, j], M[3, j]
         out[0, j] = 0.0 + m0 + a02 * m2 + a03 * m3
         out[1, j] = 0.0 + m1 + a12 * m2 + a13 * m3
-        out[2, j] = 0.0 + m2
+        out[2, j] = 0.0 + a22 * m2
         out[3, j] = 0.0 + a32 * m2 + m3
 
 
 @njit(inline='always')
 def times_motion_transpose(M, a, out):
     """``out = M A^T`` for ``M (4, 4)`` and the motion Jacobian ``A`` of the entries ``a``."""
-    a02, a03, a12, a13, a32 = a
+    a02, a03, a12, a13, a22, a32 = a
     for i in range(NX):
         m0, m1, m2, m3 = M[i, 0], M[i, 1], M[i, 2], M[i, 3]
         out[i, 0] = 0.0 + m0 + m2 * a02 + m3 * a03
         out[i, 1] = 0.0 + m1 + m2 * a12 + m3 * a13
-        out[i, 2] = 0.0 + m2
+        out[i, 2] = 0.0 + m2 * a22
         out[i, 3] = 0.0 + m2 * a32 + m3
 
 
 @njit(inline='always')
 def times_motion(M, a, out):
     """``out = M A`` for ``M (4, 4)`` and the motion Jacobian ``A`` of the entries ``a``."""
-    a02, a03, a12, a13, a32 = a
+    a02, a03, a12, a13, a22, a32 = a
     for i in range(NX):
         m0, m1, m2, m3 = M[i, 0], M[i, 1], M[i, 2], M[i, 3]
         out[i, 0] = 0.0 + m0
         out[i, 1] = 0.0 + m1
-        out[i, 2] = 0.0 + m0 * a02 + m1 * a12 + m2 + m3 * a32
+        out[i, 2] = 0.0 + m0 * a02 + m1 * a12 + m2 * a22 + m3 * a32
         out[i, 3] = 0.0 + m0 * a03 + m1 * a13 + m3
 
 
@@ -108,23 +109,23 @@ def times_motion(M, a, out):
 def add_motion_transpose_times(C, a, M, out):
     """``out = C + A^T M`` for ``C``, ``M (4, 4)`` and the motion Jacobian ``A`` of the entries ``a``
     (each sum begun at ``C``'s entry)."""
-    a02, a03, a12, a13, a32 = a
+    a02, a03, a12, a13, a22, a32 = a
     for j in range(NX):
         m0, m1, m2, m3 = M[0, j], M[1, j], M[2, j], M[3, j]
         out[0, j] = C[0, j] + m0
         out[1, j] = C[1, j] + m1
-        out[2, j] = C[2, j] + a02 * m0 + a12 * m1 + m2 + a32 * m3
+        out[2, j] = C[2, j] + a02 * m0 + a12 * m1 + a22 * m2 + a32 * m3
         out[3, j] = C[3, j] + a03 * m0 + a13 * m1 + m3
 
 
 @njit(inline='always')
 def add_motion_transpose_times_vector(c, a, m, out):
     """``out = c + A^T m`` for vectors ``c``, ``m`` (4,) and the motion Jacobian ``A`` of the entries ``a``."""
-    a02, a03, a12, a13, a32 = a
+    a02, a03, a12, a13, a22, a32 = a
     m0, m1, m2, m3 = m[0], m[1], m[2], m[3]
     out[0] = c[0] + m0
     out[1] = c[1] + m1
-    out[2] = c[2] + a02 * m0 + a12 * m1 + m2 + a32 * m3
+    out[2] = c[2] + a02 * m0 + a12 * m1 + a22 * m2 + a32 * m3
     out[3] = c[3] + a03 * m0 + a13 * m1 + m3
 
 

@@ -30,6 +30,8 @@ keep the per-step loops (here and in `belief`, `chance`, `ilqr`) fast on these t
   reads the arrays it loops over into locals first: a field read inside a loop can cost a
   reference count update at every read.
 """
+import math
+
 import numpy as np
 
 from .jit import njit
@@ -39,6 +41,8 @@ NU = 2  # a, delta
 NW = 2  # w_a, w_kappa
 
 _SERIES = 1e-2  # |phi| below which S, C and their derivatives use their Taylor series
+_CLAMP_FREE = 8.0  # z above which the clamp's statistical linearization is the plain model (corrections < 1e-15)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
 @njit(inline='always')
@@ -66,6 +70,37 @@ def curvature(delta, wheelbase):
 
 
 @njit(inline='always')
+def clamped_acceleration(a, v, dt, clamp):
+    """The acceleration of the motion under the truth's non-reversing clamp, by moments (notes N30).
+
+    The truth applies ``y = max(a + w_a, -v/T)`` with ``w_a ~ N(0, sigma_a^2)`` (N23).  With
+    ``z = (a + v/T) / sigma_a`` (how far the command lies above the clamp), ``m1 = z Phi(z) + phi(z)``
+    and ``r = (z^2 + 1) Phi(z) + z phi(z) - m1^2`` (the truncated normal's moments)::
+
+        h    = E[y] = a + sigma_a (phi(z) - z Phi(-z))      h_a = dh/da = Phi(z)
+        h_v  = dh/dv = -Phi(-z) / T                         h_vv = dh_v/dv = phi(z) / (sigma_a T^2)
+        g    = std(y) / sigma_a = sqrt(r)                   g_v = dg/dv = m1 Phi(-z) / (g sigma_a T)
+
+    The model's motion is the mean, ``h``, and the noise enters with the gain ``g``, so that the
+    one-step covariance holds the clamped acceleration's variance.  Returns ``(h, h_a, h_v, h_vv, g,
+    g_v)``; ``clamp = sigma_a``: 0 (the paper's model) or ``z >= 8`` gives the plain ``(a, 1, 0, 0, 1, 0)``.
+    """
+    if clamp <= 0.0:
+        return a, 1.0, 0.0, 0.0, 1.0, 0.0
+    z = (a + v / dt) / clamp
+    if z >= _CLAMP_FREE:
+        return a, 1.0, 0.0, 0.0, 1.0, 0.0
+    pdf = _INV_SQRT_2PI * math.exp(-0.5 * z * z)
+    tail = 0.5 * math.erfc(z / math.sqrt(2.0))  # Phi(-z)
+    cdf = 0.5 * math.erfc(-z / math.sqrt(2.0))  # Phi(z)
+    m1 = z * cdf + pdf
+    r = max((z * z + 1.0) * cdf + z * pdf - m1 * m1, 0.0)
+    g = math.sqrt(r)
+    g_v = m1 * tail / (g * clamp * dt) if g > 0.0 else 0.0
+    return a + clamp * (pdf - z * tail), cdf, -tail / dt, pdf / (clamp * dt * dt), g, g_v
+
+
+@njit(inline='always')
 def arc_step(px, py, v, theta, acc, k, dt):
     """`eq:model` on scalars: the state after one step with acceleration ``acc``, curvature ``k``."""
     d = v * dt + 0.5 * acc * dt * dt
@@ -83,10 +118,12 @@ def dynamics(x, u, w, dt, wheelbase, out):
 
 
 @njit(inline='always')
-def advance(X, U, k, dt, wheelbase):
-    """``X[k+1] = f(X[k], U[k], 0)`` in place along a trajectory."""
+def advance(X, U, k, dt, wheelbase, clamp):
+    """``X[k+1] = f(X[k], U[k], 0)`` in place along a trajectory; with ``clamp = sigma_a > 0`` the mean
+    motion under the truth's clamp, the acceleration `clamped_acceleration`'s ``h`` (notes N30)."""
+    h = clamped_acceleration(U[k, 0], X[k, 2], dt, clamp)[0]
     X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = arc_step(
-        X[k, 0], X[k, 1], X[k, 2], X[k, 3], U[k, 0], curvature(U[k, 1], wheelbase), dt)
+        X[k, 0], X[k, 1], X[k, 2], X[k, 3], h, curvature(U[k, 1], wheelbase), dt)
 
 
 @njit(inline='always')
@@ -103,10 +140,16 @@ def arc_terms(v, theta, a, delta, dt, wheelbase):
 
 
 @njit(inline='always')
-def jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j):
+def jacobians_at(v, theta, a, delta, dt, wheelbase, clamp, A, B, W, j):
     """``A[j] = df/dx``, ``B[j] = df/du``, ``W[j] = df/dw`` at ``(v, theta, a, delta)``, ``w = 0``
-    (`eq:coefficient`; they do not depend on ``px, py``)."""
-    k, d, phi, _, _, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, a, delta, dt, wheelbase)
+    (`eq:coefficient`; they do not depend on ``px, py``).
+
+    With ``clamp = sigma_a > 0`` they are those of the motion under the clamp (notes N30): the
+    acceleration is `clamped_acceleration`'s ``h``, its column ``c = df/dacc`` enters ``B`` with
+    ``h_a = Phi(z)`` and ``W`` with ``g``, and ``A``'s speed column gains ``h_v c`` (``A[2, 2] = Phi(z)``).
+    """
+    h, h_a, h_v, _, g, _ = clamped_acceleration(a, v, dt, clamp)
+    k, d, phi, _, _, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, h, delta, dt, wheelbase)
     dk_ddelta = (1.0 + np.tan(delta) ** 2) / wheelbase  # sec^2(delta) / L
     # d(d P)/d(d) along a change of d with fixed k: P + d P_phi k = P + phi P_phi
     Px_d = P + phi * P_phi
@@ -133,14 +176,20 @@ def jacobians_at(v, theta, a, delta, dt, wheelbase, A, B, W, j):
     for i in range(NX):
         B[j, i, 0] = W[j, i, 0]
         B[j, i, 1] = W[j, i, 1] * dk_ddelta
+    if h_v != 0.0:  # under the clamp (notes N30)
+        for i in range(NX):
+            c = W[j, i, 0]
+            A[j, i, 2] += h_v * c
+            B[j, i, 0] = h_a * c
+            W[j, i, 0] = g * c
 
 
 @njit
-def dynamics_jacobians(x, u, dt, wheelbase, A, B, W):
+def dynamics_jacobians(x, u, dt, wheelbase, clamp, A, B, W):
     """``A = df/dx``, ``B = df/du``, ``W = df/dw`` at ``w = 0`` (`eq:coefficient`): `jacobians_at`
     for one state."""
     A1, B1, W1 = np.empty((1, NX, NX)), np.empty((1, NX, NU)), np.empty((1, NX, NW))
-    jacobians_at(x[2], x[3], u[0], u[1], dt, wheelbase, A1, B1, W1, 0)
+    jacobians_at(x[2], x[3], u[0], u[1], dt, wheelbase, clamp, A1, B1, W1, 0)
     A[:] = A1[0]
     B[:] = B1[0]
     W[:] = W1[0]
@@ -158,39 +207,58 @@ def arc_factors_second(phi):
 
 
 @njit(inline='always')
-def speed_jacobians(v, theta, a, delta, dt, wheelbase, dA, dW):
+def speed_jacobians(v, theta, a, delta, dt, wheelbase, clamp, dA, dW):
     """``dA = dA/dv``, ``dW = dW/dv`` of `eq:coefficient` (Algorithm 2's tangent along the speed).
 
-    ``d = v T + a T^2/2`` and ``phi = k d`` move with ``v`` (``dd/dv = T``, ``dphi/dv = k T``), so with
-    ``P_pp = cos(theta) S'' - sin(theta) C''`` (``Qy_pp`` alike) and ``Px_d = P + phi P_phi``::
+    ``d = v T + h T^2/2`` and ``phi = k d`` move with ``v`` (``e = dd/dv = T + h_v T^2/2``,
+    ``dphi/dv = k e``; without the clamp ``h = a``, ``e = T``), so with ``P_pp = cos(theta) S'' -
+    sin(theta) C''`` (``Qy_pp`` alike) and ``Px_d = P + phi P_phi``::
 
-        dPx_d/dv = k T (2 P_phi + phi P_pp)        dPy_d/dv = k T (2 Qy_phi + phi Qy_pp)
-        dA[0, 2] = T dPx_d/dv    dA[0, 3] = -T Py_d    dA[1, 2] = T dPy_d/dv    dA[1, 3] = T Px_d
+        dPx_d/dv = k e (2 P_phi + phi P_pp)        dPy_d/dv = k e (2 Qy_phi + phi Qy_pp)
+        dA[0, 2] = e dPx_d/dv    dA[0, 3] = -e Py_d    dA[1, 2] = e dPy_d/dv    dA[1, 3] = e Px_d
         dW[:, 0] = T^2/2 (dPx_d/dv, dPy_d/dv, 0, 0)
-        dW[:, 1] = (d T (2 P_phi + phi P_pp), d T (2 Qy_phi + phi Qy_pp), 0, T)
+        dW[:, 1] = (d e (2 P_phi + phi P_pp), d e (2 Qy_phi + phi Qy_pp), 0, e)
     and every other entry (the identity, ``A[3, 2] = k T``, ``W[2, 0] = T``) is constant in ``v``.
+    Under the clamp (notes N30: ``A[:, 2] = e (Px_d, Py_d, *, k)`` with ``A[2, 2] = 1 + T h_v``, and
+    ``W[:, 0] = g c``) the terms of ``h_vv`` and ``g_v`` (`clamped_acceleration`) join them::
+
+        dA[0, 2] += T^2/2 h_vv Px_d   dA[1, 2] += T^2/2 h_vv Py_d   dA[2, 2] = T h_vv   dA[3, 2] = k T^2/2 h_vv
+        dW[:, 0] = g (the column above) + g_v c,   c = (T^2/2 Px_d, T^2/2 Py_d, T, k T^2/2)
     Algorithm 2 (`belief.variance_propagation`) propagates its belief tangent with these.
     """
-    k, d, phi, ct, st, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, a, delta, dt, wheelbase)
+    h, _, h_v, h_vv, g, g_v = clamped_acceleration(a, v, dt, clamp)
+    k, d, phi, ct, st, P, Qy, P_phi, Qy_phi = arc_terms(v, theta, h, delta, dt, wheelbase)
     dds, ddc = arc_factors_second(phi)
     Px_g = 2.0 * P_phi + phi * (ct * dds - st * ddc)   # d(Px_d)/dphi
     Py_g = 2.0 * Qy_phi + phi * (st * dds + ct * ddc)  # d(Py_d)/dphi
+    half_t2 = 0.5 * dt * dt
+    e = dt + half_t2 * h_v if h_v != 0.0 else dt
     for i in range(NX):
         for b in range(NX):
             dA[i, b] = 0.0
-    dA[0, 2] = dt * k * dt * Px_g
-    dA[0, 3] = -dt * (Qy + phi * Qy_phi)
-    dA[1, 2] = dt * k * dt * Py_g
-    dA[1, 3] = dt * (P + phi * P_phi)
-    half_t2 = 0.5 * dt * dt
-    dW[0, 0] = half_t2 * k * dt * Px_g
-    dW[1, 0] = half_t2 * k * dt * Py_g
+    dA[0, 2] = e * k * e * Px_g
+    dA[0, 3] = -e * (Qy + phi * Qy_phi)
+    dA[1, 2] = e * k * e * Py_g
+    dA[1, 3] = e * (P + phi * P_phi)
+    dW[0, 0] = half_t2 * k * e * Px_g
+    dW[1, 0] = half_t2 * k * e * Py_g
     dW[2, 0] = 0.0
     dW[3, 0] = 0.0
-    dW[0, 1] = d * dt * Px_g
-    dW[1, 1] = d * dt * Py_g
+    dW[0, 1] = d * e * Px_g
+    dW[1, 1] = d * e * Py_g
     dW[2, 1] = 0.0
-    dW[3, 1] = dt
+    dW[3, 1] = e
+    if h_v != 0.0:  # under the clamp (notes N30)
+        Px_d = P + phi * P_phi
+        Py_d = Qy + phi * Qy_phi
+        dA[0, 2] += half_t2 * h_vv * Px_d
+        dA[1, 2] += half_t2 * h_vv * Py_d
+        dA[2, 2] = dt * h_vv
+        dA[3, 2] = k * half_t2 * h_vv
+        dW[0, 0] = g * dW[0, 0] + g_v * half_t2 * Px_d
+        dW[1, 0] = g * dW[1, 0] + g_v * half_t2 * Py_d
+        dW[2, 0] = g_v * dt
+        dW[3, 0] = g_v * k * half_t2
 
 
 @njit
@@ -225,12 +293,13 @@ def measurement_covariance_at_speed(v, sigma_v, floor, R):
 
 
 @njit
-def rollout(x0, U, dt, wheelbase, X):
-    """Noise-free forward simulation ``x_{k+1} = f(x_k, u_k, 0)`` from ``x0`` (Algorithm 1, line 1)."""
+def rollout(x0, U, dt, wheelbase, clamp, X):
+    """Noise-free forward simulation ``x_{k+1} = f(x_k, u_k, 0)`` from ``x0`` (Algorithm 1, line 1;
+    ``clamp``: `advance`)."""
     for i in range(NX):
         X[0, i] = x0[i]
     for k in range(U.shape[0]):
-        advance(X, U, k, dt, wheelbase)
+        advance(X, U, k, dt, wheelbase, clamp)
 
 
 # ---------------------------------------------------------------- numpy-facing conveniences
@@ -243,11 +312,11 @@ def step(x, u, w=None, *, dt, wheelbase):
     return out
 
 
-def jacobians(x, u, *, dt, wheelbase):
-    """``(A, B, W)`` at ``(x, u, w = 0)`` as new arrays."""
+def jacobians(x, u, *, dt, wheelbase, clamp=0.0):
+    """``(A, B, W)`` at ``(x, u, w = 0)`` as new arrays (``clamp``: `jacobians_at`)."""
     A, B, W = np.empty((NX, NX)), np.empty((NX, NU)), np.empty((NX, NW))
     dynamics_jacobians(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float),
-                       dt, wheelbase, A, B, W)
+                       dt, wheelbase, float(clamp), A, B, W)
     return A, B, W
 
 

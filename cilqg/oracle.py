@@ -40,8 +40,8 @@ import numpy as np
 
 from .belief import COV_CLOSED, COV_NONE, COV_OPEN, COV_PRIOR, covariance_along
 from .ilqr import plan_tracking_cost
-from .model import _SERIES, NU, NW, NX, rollout
-from .problem import control_bounds, control_margins, get_method, state_margins
+from .model import _CLAMP_FREE, _SERIES, NU, NW, NX, rollout
+from .problem import control_bounds, control_margins, get_method, motion_clamp, state_margins
 
 __all__ = ["INSTALL_HINT", "OracleUnavailable", "OracleResult", "available", "solve_oracle",
            "casadi_dynamics", "casadi_belief_step", "own_covariance", "own_max_constraint", "active_features"]
@@ -86,12 +86,21 @@ def _arc_factors(ca, phi):
     return s, c
 
 
-def casadi_dynamics(dt, wheelbase):
+def casadi_dynamics(dt, wheelbase, clamp=0.0):
     """The CasADi function ``f(x, u, w)`` of `eq:model` (notes N5): acceleration ``u0 + w0`` and
-    curvature ``tan(u1)/L + w1`` on an exact arc of length ``d = v T + acc T^2/2``."""
+    curvature ``tan(u1)/L + w1`` on an exact arc of length ``d = v T + acc T^2/2``.  With ``clamp =
+    sigma_a > 0`` the acceleration is ``h + g w0``, the truth's clamp by its moments
+    (`model.clamped_acceleration`, notes N30), whose Jacobians at ``w = 0`` are `model.jacobians_at`'s."""
     ca = _casadi()
     x, u, w = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("w", NW)
     acc = u[0] + w[0]
+    if clamp > 0.0:
+        z = (u[0] + x[2] / dt) / clamp
+        pdf, cdf = ca.exp(-0.5 * z * z) / np.sqrt(2.0 * np.pi), 0.5 * (1.0 + ca.erf(z / np.sqrt(2.0)))
+        m1 = z * cdf + pdf
+        g = ca.sqrt(ca.fmax((z * z + 1.0) * cdf + z * pdf - m1 * m1, 1e-300))  # finite derivative at g = 0
+        h = u[0] + clamp * (pdf - z * (1.0 - cdf))
+        acc = ca.if_else(z >= _CLAMP_FREE, acc, h + g * w[0])
     k = ca.tan(u[1]) / wheelbase + w[1]
     d = x[2] * dt + 0.5 * acc * dt * dt
     phi = k * d
@@ -120,14 +129,14 @@ def pack(M):
     return np.stack([M[..., i, j] for i, j in _TRIU], axis=-1)
 
 
-def casadi_belief_step(problem, mode):
+def casadi_belief_step(problem, mode, clamp=0.0):
     """Algorithm 2's step as a CasADi function ``(s_k, x_k, u_k, x_{k+1}) -> (s_{k+1}, p_{k+1})`` on
     packed covariances: ``A``, ``W`` are CasADi Jacobians of `casadi_dynamics` at ``w = 0``,
     ``p = Sigma^p = A Sigma A^T + W Sigma_w W^T``; with ``mode`` COV_CLOSED or COV_PRIOR the Joseph
     update with ``H = I`` and ``R = v_{k+1}^2 Sigma_v + floor I`` follows (symmetrized, as in
-    `belief`) and gives ``s``; COV_OPEN: ``s = p``."""
+    `belief`) and gives ``s``; COV_OPEN: ``s = p``.  ``clamp``: `casadi_dynamics`."""
     ca = _casadi()
-    f = casadi_dynamics(problem.dt, problem.wheelbase)
+    f = casadi_dynamics(problem.dt, problem.wheelbase, clamp)
     x, u, w = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("w", NW)
     s, xn = ca.SX.sym("s", NS), ca.SX.sym("xn", NX)
     fx = f(x, u, w)
@@ -153,7 +162,7 @@ def casadi_belief_step(problem, mode):
 def own_covariance(problem, method, X, U):
     """The method's belief along ``(X, U)`` by `belief.variance_propagation` (zeros for CILQR)."""
     m = get_method(method) if isinstance(method, str) else method
-    return covariance_along(problem, X, U, m.covariance)
+    return covariance_along(problem, X, U, m.covariance, motion_clamp(problem, m))
 
 
 def own_max_constraint(problem, method, X, U):
@@ -242,8 +251,9 @@ def _build(problem, method, features):
     N = problem.horizon
     belief = method.tighten and method.covariance != COV_NONE
     z = problem.z if method.tighten else 0.0
-    f = casadi_dynamics(problem.dt, problem.wheelbase)
-    step = casadi_belief_step(problem, method.covariance) if belief else None
+    clamp = motion_clamp(problem, method)
+    f = casadi_dynamics(problem.dt, problem.wheelbase, clamp)
+    step = casadi_belief_step(problem, method.covariance, clamp) if belief else None
     U = ca.SX.sym("U", NU, N)
     Xs = ca.SX.sym("X", NX, N)
     S = ca.SX.sym("S", NS, N) if belief else ca.SX.zeros(NS, 0)
@@ -296,7 +306,7 @@ def _vector(problem, method, X, U, belief):
     parts = [U.reshape(-1), X[1:].reshape(-1)]
     if belief:  # the variables hold the propagated belief: Sigma^m (CILQG-CL tightens with its prior)
         carried = COV_CLOSED if method.covariance == COV_PRIOR else method.covariance
-        parts.append(pack(covariance_along(problem, X, U, carried)[1:]).reshape(-1))
+        parts.append(pack(covariance_along(problem, X, U, carried, motion_clamp(problem, method))[1:]).reshape(-1))
     return np.concatenate(parts)
 
 
@@ -335,7 +345,7 @@ def solve_oracle(problem, method, states, controls, rounds=3, options=None):
         U = np.ascontiguousarray(wopt[:N * NU].reshape(N, NU))
         X_ipopt = np.vstack([problem.x0, wopt[N * NU:N * (NU + NX)].reshape(N, NX)])
         X = np.empty((N + 1, NX))
-        rollout(np.ascontiguousarray(problem.x0, float), U, problem.dt, problem.wheelbase, X)
+        rollout(np.ascontiguousarray(problem.x0, float), U, problem.dt, problem.wheelbase, motion_clamp(problem, m), X)
         new = active_features(problem, X)
         changed = int(np.sum(new[1:] != features[1:]))
         features = new

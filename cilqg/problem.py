@@ -29,6 +29,7 @@ class Method:
     tighten: bool        # False: deterministic planning, gamma = 0 (CILQR)
     label: str = ""
     recover: bool = False  # an infeasible plan is recovered within the least relaxation (notes N30)
+    clamp: bool = False    # its motion is the mean under the truth's non-reversing clamp (notes N30)
 
 
 METHODS = {
@@ -36,7 +37,7 @@ METHODS = {
     "cilqr": Method("cilqr", COV_NONE, BARRIER, False, "CILQR"),
     "gbsp": Method("gbsp", COV_CLOSED, SOFT, True, "GBSP"),
     "open-cilqg": Method("open-cilqg", COV_OPEN, BARRIER, True, "Open CILQG"),
-    "cilqg-cl": Method("cilqg-cl", COV_PRIOR, BARRIER, True, "CILQG-CL", recover=True),
+    "cilqg-cl": Method("cilqg-cl", COV_PRIOR, BARRIER, True, "CILQG-CL", recover=True, clamp=True),
 }
 
 
@@ -224,24 +225,31 @@ def kernel_settings(problem, method, warm=False):
     return _settings(*_settings_key(problem), method, bool(warm))
 
 
+def motion_clamp(problem, method):
+    """The kernels' ``clamp`` for ``method`` on ``problem``: the actuator's acceleration std ``sigma_a``
+    for a method whose motion is the mean under the truth's clamp (CILQG-CL, notes N30), else 0."""
+    return float(np.sqrt(problem.sigma_w[0, 0])) if method.clamp else 0.0
+
+
 def _settings_key(problem):
     """What of ``problem`` its kernel settings depend on, by value (the cache key of `_settings`)."""
-    return problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z), float(problem.meas_floor)
+    return (problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z), float(problem.meas_floor),
+            float(np.sqrt(problem.sigma_w[0, 0])))
 
 
 @lru_cache(maxsize=64)
-def _settings_by_start(s, dt, wheelbase, z, meas_floor, method, warm):
+def _settings_by_start(s, dt, wheelbase, z, meas_floor, accel_std, method, warm):
     """`solve`'s kernel settings, ``{from a warm start?: Settings}``, for ``warm`` and the cold starts (one
     look-up a solve)."""
-    return {w: _settings(s, dt, wheelbase, z, meas_floor, method, w) for w in {warm, False}}
+    return {w: _settings(s, dt, wheelbase, z, meas_floor, accel_std, method, w) for w in {warm, False}}
 
 
 @lru_cache(maxsize=64)
-def _settings(s, dt, wheelbase, z, meas_floor, method, warm):
+def _settings(s, dt, wheelbase, z, meas_floor, accel_std, method, warm):
     """`kernel_settings` by value: a campaign's problems share a few (`solve` asks through `_settings_by_start`)."""
     tighten = method.tighten
     return _k.Settings(
-        dt=dt, wheelbase=wheelbase, z=z if tighten else 0.0,
+        dt=dt, wheelbase=wheelbase, clamp=accel_std if method.clamp else 0.0, z=z if tighten else 0.0,
         t0=float(s.t0), t0_feasible=float(s.t0_warm if warm else s.t0),
         t_strong=float(s.t0 / s.mu if warm and s.strong_phase1 else s.t0), t_strong_cold=float(s.t0),  # notes N25
         mu=float(s.mu), t_max=float(s.t_max),
@@ -288,7 +296,7 @@ def cold_starts(problem, method, u_lo, u_hi, detour=True):
     (``detour``) the detours around any static obstacle the zero-control rollout runs into (`guess.detours`)."""
     N = problem.horizon
     z = problem.z if method.tighten else 0.0
-    found = detours(problem, u_lo, u_hi, z, method.covariance) if detour else []
+    found = detours(problem, u_lo, u_hi, z, method.covariance, motion_clamp(problem, method)) if detour else []
     return [(U, _NO_START, False, "cold" if j == 0 else "detour") for j, U in enumerate([np.zeros((N, NU))] + found)]
 
 
@@ -326,7 +334,7 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
         U0, U1 = np.ascontiguousarray(warm_start, dtype=float), _NO_START
         if warm_states is not None:
             U1 = track(x0, np.ascontiguousarray(warm_states, float), U0, u_lo, u_hi, float(problem.dt),
-                       float(problem.wheelbase), np.empty((N + 1, NX)), np.empty((N, NU)))[1]
+                       float(problem.wheelbase), motion_clamp(problem, m), np.empty((N + 1, NX)), np.empty((N, NU)))[1]
         starts = [(U0, U1, True, "warm")]
     else:
         starts = cold_starts(problem, m, u_lo, u_hi, detour)
@@ -405,7 +413,7 @@ def strong_retry(problem, runs, gates, attempt, cold, u_lo, u_hi):
     if best[5] is None and not other_side(problem, best[2]):
         return runs
     along = track(np.ascontiguousarray(problem.x0, float), np.ascontiguousarray(problem.ref, float),
-                  np.zeros((N, NU)), u_lo, u_hi, float(problem.dt), float(problem.wheelbase),
+                  np.zeros((N, NU)), u_lo, u_hi, float(problem.dt), float(problem.wheelbase), cold.clamp,
                   np.empty((N + 1, NX)), np.empty((N, NU)))[1]
     t = cold.t0 / cold.mu
     strong = cold._replace(t_strong=t, t_strong_cold=t)

@@ -62,7 +62,7 @@ def _stage(X, S, U, k, ref, Qk, Rm, Ga, ma, bounds, penalty):
 
 @njit
 def _rollout_cost(x0, X, Sbar, U, X0, U0, kff, Kfb, alpha, T, D, ref, Qk, Rm, Ga, ma, bounds, penalty, dt,
-                  wheelbase, Xn, Sn, Un):
+                  wheelbase, clamp, Xn, Sn, Un):
     """The forward pass of the augmented iLQR: ``u_k = u_bar_k + alpha k_k + K_k (xi_k - xi_bar_k)`` about
     the inner loop's plan ``(X, Sbar, U)``, the state through the model, ``ds`` through Algorithm 2
     linearized at ``(X0, U0)``; returns ``(J, cmax)``."""
@@ -85,7 +85,7 @@ def _rollout_cost(x0, X, Sbar, U, X0, U0, kff, Kfb, alpha, T, D, ref, Qk, Rm, Ga
         cmax = max(cmax, ck)
         if k == N:
             break
-        advance(Xn, Un, k, dt, wheelbase)
+        advance(Xn, Un, k, dt, wheelbase, clamp)
         for a in range(NX):
             dz[a] = Xn[k, a] - X0[k, a]
         for i in range(NU):
@@ -193,7 +193,7 @@ def _backward(X, Sbar, U, A, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, 
 
 
 @njit
-def _inner(x0, X, U, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, dt, wheelbase):
+def _inner(x0, X, U, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, dt, wheelbase, clamp):
     """iLQR on the augmented model, linearized at the strictly feasible plan ``(X, U)``, which it
     improves in place (the ``A_k, B_k`` of each iteration's own nominal, the belief's ``T, D`` of the
     linearization point); returns its iterations."""
@@ -209,13 +209,13 @@ def _inner(x0, X, U, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, dt, whee
     rho, it = 1e-6, 0
     while it < MAX_INNER:
         it += 1
-        linearize(X, U, dt, wheelbase, A, B, W)
+        linearize(X, U, dt, wheelbase, clamp, A, B, W)
         ok, dV1, dV2 = _backward(X, Sbar, U, A, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, rho, kff, Kfb)
         accepted, alpha, Jn = False, 1.0, J
         if ok:
             for _ in range(12):
                 Jn, cn = _rollout_cost(x0, X, Sbar, U, X0, U0, kff, Kfb, alpha, T, D, ref, Qk, Rm, Ga, ma, bounds,
-                                       penalty, dt, wheelbase, Xn, Sn, Un)
+                                       penalty, dt, wheelbase, clamp, Xn, Sn, Un)
                 if np.isfinite(Jn) and cn < 0.0 and Jn < J - 1e-4 * max(-(alpha * dV1 + alpha * alpha * dV2), 0.0):
                     accepted = True
                     break
@@ -240,7 +240,7 @@ def _at_plan(X, U, belief, obstacles, u_lo, u_hi, settings, Sigma, dS, Ga, ma):
     (`coupling.augmented_constraints` into ``Ga, ma``, no back-off); returns its largest constraint
     value, Algorithm 3's at ``ds = 0``, with the control bounds."""
     variance_propagation(X, U, belief.Sigma0, belief.sigma_w, belief.sigma_v, settings.meas_floor, settings.dt,
-                         settings.wheelbase, settings.cov_mode, Sigma, dS)
+                         settings.wheelbase, settings.clamp, settings.cov_mode, Sigma, dS)
     augmented_constraints(X, Sigma, obstacles, settings.z, 0.0, Ga, ma)
     return max_constraint(X, U, Constraints(Ga[:, :, :NX], ma, np.zeros_like(ma), u_lo, u_hi))
 
@@ -267,10 +267,11 @@ def refine(x0, X, U, Sigma, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     outer, inner = 0, 0
     while outer < MAX_REFINE:
         outer += 1
-        linearize_belief(X, U, Sigma, settings.cov_mode, settings.dt, settings.wheelbase, belief.sigma_w,
-                         belief.sigma_v, settings.meas_floor, T, D)
+        linearize_belief(X, U, Sigma, settings.cov_mode, settings.dt, settings.wheelbase, settings.clamp,
+                         belief.sigma_w, belief.sigma_v, settings.meas_floor, T, D)
         Xp, Up = X.copy(), U.copy()
-        inner += _inner(x0, X, U, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, settings.dt, settings.wheelbase)
+        inner += _inner(x0, X, U, B, T, D, ref, Qk, Rm, Ga, ma, u_lo, u_hi, penalty, settings.dt, settings.wheelbase,
+                        settings.clamp)
         Ustep = U.copy()
         beta = 1.0
         while _at_plan(X, U, belief, obstacles, u_lo, u_hi, settings, Sigma, dS, Ga, ma) >= 0.0:
@@ -282,7 +283,7 @@ def refine(x0, X, U, Sigma, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
             for k in range(N):
                 for i in range(NU):
                     U[k, i] = Up[k, i] + beta * (Ustep[k, i] - Up[k, i])
-            rollout(x0, U, settings.dt, settings.wheelbase, X)
+            rollout(x0, U, settings.dt, settings.wheelbase, settings.clamp, X)
         if max_change(X, Xp) < TOL_MOVE:
             break
     return outer, inner

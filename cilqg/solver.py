@@ -28,6 +28,7 @@ class Settings(NamedTuple):
 
     dt: float                 # sampling time T [s]
     wheelbase: float          # L [m]
+    clamp: float              # sigma_a: the motion is the mean under the truth's clamp (CILQG-CL, N30); 0: eq:model
     z: float                  # Phi^-1(p), the tightening factor (0: no tightening, CILQR)
     t0: float                 # initial barrier parameter t (a cold start)
     t0_feasible: float        # initial t from a strictly feasible start
@@ -132,7 +133,7 @@ def evaluate_start(x0, Ub, belief, obstacles, u_lo, u_hi, settings, X, Sigma, ti
     unrelaxed: how infeasible a start it is, and a `Start` Algorithm 1 resumes from without
     repeating that evaluation (not profiled: a look at a start)."""
     start = fresh_start(Ub.shape[0], n_state_constraints(obstacles), u_lo, u_hi)
-    rollout(x0, Ub, settings.dt, settings.wheelbase, X)
+    rollout(x0, Ub, settings.dt, settings.wheelbase, settings.clamp, X)
     cmax = belief_and_constraints(X, Ub, belief, obstacles, settings, Sigma, start.cons, start.work,
                                   Timer(False, timer.clock, timer.seconds))
     return Start(True, cmax, start.cons, start.work)
@@ -150,12 +151,12 @@ def cold_start(settings):
     """``settings`` with the cold barrier schedule: ``t0`` also from a strictly feasible start, and
     the cold runs' phase I (``t_strong_cold``)."""
     s = settings
-    return Settings(dt=s.dt, wheelbase=s.wheelbase, z=s.z, t0=s.t0, t0_feasible=s.t0, t_strong=s.t_strong_cold,
-                    t_strong_cold=s.t_strong_cold, mu=s.mu, t_max=s.t_max, delta=s.delta, weight=s.weight,
-                    tol_inner=s.tol_inner, tol_x=s.tol_x, rho0=s.rho0, rho_max=s.rho_max, meas_floor=s.meas_floor,
-                    backoff=s.backoff, speed_sensitivity=s.speed_sensitivity, max_outer=s.max_outer,
-                    max_inner=s.max_inner, max_line_search=s.max_line_search, cov_mode=s.cov_mode, penalty=s.penalty,
-                    recover=s.recover, cold_first=0)
+    return Settings(dt=s.dt, wheelbase=s.wheelbase, clamp=s.clamp, z=s.z, t0=s.t0, t0_feasible=s.t0,
+                    t_strong=s.t_strong_cold, t_strong_cold=s.t_strong_cold, mu=s.mu, t_max=s.t_max, delta=s.delta,
+                    weight=s.weight, tol_inner=s.tol_inner, tol_x=s.tol_x, rho0=s.rho0, rho_max=s.rho_max,
+                    meas_floor=s.meas_floor, backoff=s.backoff, speed_sensitivity=s.speed_sensitivity,
+                    max_outer=s.max_outer, max_inner=s.max_inner, max_line_search=s.max_line_search,
+                    cov_mode=s.cov_mode, penalty=s.penalty, recover=s.recover, cold_first=0)
 
 
 @njit(inline='always')
@@ -168,21 +169,21 @@ def ilqr_inner_loop(x0, X, U, ref, Qk, Rm, cons, feasible, settings, t, rho, wor
     ``(iterations, J, cmax, rho)``; ``(X, U)`` hold the improved plan.
     """
     A, B, W, kff, Kfb, Xn, Un = work.A, work.B, work.W, work.kff, work.Kfb, work.Xn, work.Un
-    dt, wheelbase = settings.dt, settings.wheelbase
+    dt, wheelbase, clamp = settings.dt, settings.wheelbase, settings.clamp
     penalty = inner_penalty(settings, t, feasible)
     J, cmax = evaluate(X, U, ref, Qk, Rm, cons, penalty)
     it = 0
     while it < settings.max_inner:
         it += 1
         t_lap = tic(timer)
-        linearize(X, U, dt, wheelbase, A, B, W)
+        linearize(X, U, dt, wheelbase, clamp, A, B, W)
         t_lap = lap(timer, P_LINEARIZE, t_lap)
         ok, dV1, dV2 = backward_pass(X, U, A, B, ref, Qk, Rm, cons, penalty, rho, kff, Kfb)
         t_lap = lap(timer, P_BACKWARD, t_lap)
         accepted = False
         if ok:
             accepted, Jn, cn, alpha = line_search(x0, X, U, J, cmax, kff, Kfb, dV1, dV2, ref, Qk, Rm, cons, penalty,
-                                                  dt, wheelbase, settings.max_line_search, Xn, Un)
+                                                  dt, wheelbase, clamp, settings.max_line_search, Xn, Un)
             t_lap = lap(timer, P_FORWARD, t_lap)
         if not accepted:
             rho = max(rho * 10.0, 1e-6)
@@ -234,7 +235,7 @@ def belief_and_constraints(X, U, belief, obstacles, settings, Sigma, cons, work,
     """Algorithm 2 then Algorithm 3 along the nominal; returns its largest tightened constraint value."""
     t_lap = tic(timer)
     variance_propagation(X, U, belief.Sigma0, belief.sigma_w, belief.sigma_v, settings.meas_floor, settings.dt,
-                         settings.wheelbase, settings.cov_mode, Sigma, work.dSigma_dv)
+                         settings.wheelbase, settings.clamp, settings.cov_mode, Sigma, work.dSigma_dv)
     t_lap = lap(timer, P_VARIANCE, t_lap)
     linearize_chance_constraints(X, Sigma, obstacles, settings, cons, work)
     lap(timer, P_CHANCE, t_lap)
@@ -265,7 +266,7 @@ def back_off(x0, X, U, belief, obstacles, settings, Sigma, cons, work, timer):
         for k in range(N):
             for i in range(NU):
                 U[k, i] = Uprev[k, i] + beta * (Utry[k, i] - Uprev[k, i])
-        rollout(x0, U, settings.dt, settings.wheelbase, X)
+        rollout(x0, U, settings.dt, settings.wheelbase, settings.clamp, X)
         cmax = belief_and_constraints(X, U, belief, obstacles, settings, Sigma, cons, work, timer)
         beta *= 0.5
     if cmax >= 0.0:
@@ -302,7 +303,7 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     Xprev, Uprev = work.Xprev, work.Uprev
     U[:] = U0
     if not start.evaluated:
-        rollout(x0, U, settings.dt, settings.wheelbase, X)                                 # line 1
+        rollout(x0, U, settings.dt, settings.wheelbase, settings.clamp, X)                                 # line 1
     t = settings.t0 if barrier else 1.0
     rho = settings.rho0
     status, outer, inner, J = STATUS_MAX_ITER, 0, 0, np.inf

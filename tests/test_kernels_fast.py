@@ -52,7 +52,7 @@ def test_speed_jacobians_vs_central_difference():
     h = 1e-5
     dA, dW = np.empty((4, 4)), np.empty((4, 2))
     for v, theta, a, delta in _states(rng, 200):
-        model.speed_jacobians(v, theta, a, delta, DT, L, dA, dW)
+        model.speed_jacobians(v, theta, a, delta, DT, L, 0.0, dA, dW)
         Ap, Wp = _jac(v + h, theta, a, delta)
         Am, Wm = _jac(v - h, theta, a, delta)
         np.testing.assert_allclose(dA, (Ap - Am) / (2 * h), rtol=1e-6, atol=1e-9)
@@ -68,7 +68,7 @@ def _plan(rng, N=30, nc=3):
     x0 = np.array([0.0, 0.0, 5.0, 0.1])
     U = np.column_stack([rng.normal(0.0, 0.5, N), rng.normal(0.0, 0.05, N)])
     X = np.empty((N + 1, 4))
-    model.rollout(x0, U, DT, L, X)
+    model.rollout(x0, U, DT, L, 0.0, X)
     ref = X + rng.normal(0.0, 0.3, X.shape)
     Qk = np.array([np.diag(rng.uniform(0.1, 2.0, 4)) for _ in range(N + 1)])
     Rm = np.diag([0.2, 3.0])
@@ -88,13 +88,13 @@ def test_forward_cost_equals_forward_pass_then_evaluate(mode, alpha):
     x0, X, U, ref, Qk, Rm, cons, kff, Kfb = _plan(rng)
     penalty = Penalty(mode, 20.0, 1e-3, 50.0)
     Xa, Ua = np.empty_like(X), np.empty_like(U)
-    ilqr.forward_pass(x0, X, U, kff, Kfb, alpha, DT, L, Xa, Ua)
+    ilqr.forward_pass(x0, X, U, kff, Kfb, alpha, DT, L, 0.0, Xa, Ua)
     J_ref, c_ref = ilqr.evaluate(Xa, Ua, ref, Qk, Rm, cons, penalty)
     for stop in (False, True):
         if stop and c_ref >= 0.0:
             continue
         Xb, Ub = np.empty_like(X), np.empty_like(U)
-        J, c = ilqr.forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, DT, L, stop, Xb, Ub)
+        J, c = ilqr.forward_cost(x0, X, U, kff, Kfb, alpha, ref, Qk, Rm, cons, penalty, DT, L, 0.0, stop, Xb, Ub)
         assert J == J_ref and c == c_ref  # bit for bit, not approximately
         assert np.array_equal(Xb, Xa) and np.array_equal(Ub, Ua)
 
@@ -103,7 +103,7 @@ def test_forward_cost_stops_at_the_first_violation():
     rng = np.random.default_rng(11)
     x0, X, U, ref, Qk, Rm, cons, kff, Kfb = _plan(rng)
     cons.m[12, 1] += 100.0  # violated at step 12 whatever the step
-    args = (x0, X, U, kff, Kfb, 0.5, ref, Qk, Rm, cons, Penalty(BARRIER, 20.0, 1e-3, 50.0), DT, L)
+    args = (x0, X, U, kff, Kfb, 0.5, ref, Qk, Rm, cons, Penalty(BARRIER, 20.0, 1e-3, 50.0), DT, L, 0.0)
     Xn, Un = np.empty_like(X), np.empty_like(U)
     J_full, c_full = ilqr.forward_cost(*args, False, Xn, Un)
     J_stop, c_stop = ilqr.forward_cost(*args, True, Xn, Un)
@@ -208,7 +208,7 @@ def test_motion_jacobians_have_the_pattern_the_structured_products_take():
     for v, theta, a, delta in _states(rng, 200):
         A, W = _jac(v, theta, a, delta)
         dA, dW = np.empty((4, 4)), np.empty((4, 2))
-        model.speed_jacobians(v, theta, a, delta, DT, L, dA, dW)
+        model.speed_jacobians(v, theta, a, delta, DT, L, 0.0, dA, dW)
         for i in range(4):
             for j in range(4):
                 if (i, j) not in free:
@@ -280,7 +280,7 @@ def test_tangent_prior_equals_the_dense_sums_bit_for_bit():
         v, theta, a, delta = states[n]
         A, W = _jac(v, theta, a, delta)
         dA, dW = np.empty((4, 4)), np.empty((4, 2))
-        model.speed_jacobians(v, theta, a, delta, DT, L, dA, dW)
+        model.speed_jacobians(v, theta, a, delta, DT, L, 0.0, dA, dW)
         dS = rng.normal(size=(4, 4))
         np.testing.assert_array_equal(_tangent_prior(S, dS, A, dA, W, dW, sigma_w),
                                       _dense_tangent_prior(S, dS, A, dA, W, dW, sigma_w))

@@ -25,7 +25,7 @@ def _weighted_constraints(problem, U, lam, mode):
     """``sum lam[k, i] c_{k,i}`` of the rollout of ``U``, straight from Algorithms 2 and 3
     (`covariance_along`, `state_margins`)."""
     X = np.empty((U.shape[0] + 1, 4))
-    rollout(problem.x0, U, problem.dt, problem.wheelbase, X)
+    rollout(problem.x0, U, problem.dt, problem.wheelbase, 0.0, X)
     return float((lam * state_margins(problem, X, covariance_along(problem, X, U, mode))).sum())
 
 
@@ -42,7 +42,7 @@ def test_the_constraint_gradient_is_the_derivative_of_algorithms_2_and_3(problem
     lam = rng.uniform(0.0, 2.0, (N + 1, nc))
     lam[0] = 0.0
     X = np.empty((N + 1, 4))
-    rollout(problem.x0, U, problem.dt, problem.wheelbase, X)
+    rollout(problem.x0, U, problem.dt, problem.wheelbase, 0.0, X)
     _, T, D, Ga, _ = coupling.first_order_model(problem, X, U, mode, problem.z)
     gx, gu = np.empty((N + 1, 4)), np.empty((N, 2))
     coupling.constraint_gradient(Ga, T, D, lam, gx, gu)

@@ -70,6 +70,37 @@ def test_casadi_jacobians_equal_the_models():
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
 
 
+def test_casadi_motion_under_the_clamp_equals_the_models():
+    """CILQG-CL's motion under the truth's clamp (notes N30): the mean and the Jacobians at ``w = 0``
+    of CasADi's model equal `model.rollout`'s and `model.jacobians`' at and near a standstill."""
+    dt, L, sa = 0.2, 2.5, 0.3
+    x, u, w = ca.SX.sym("x", 4), ca.SX.sym("u", 2), ca.SX.sym("w", 2)
+    fx = casadi_dynamics(dt, L, sa)(x, u, w)
+    jac = ca.Function("jacobians", [x, u, w], [fx, ca.jacobian(fx, x), ca.jacobian(fx, u), ca.jacobian(fx, w)])
+    rng = np.random.default_rng(9)
+    clamped = 0
+    for n in range(100):
+        xv = rng.uniform([-5, -5, 0, -np.pi], [5, 5, 0.6 if n % 4 else 8.0, np.pi])
+        uv = rng.uniform([-4, -0.5], [2, 0.5])
+        got = [np.asarray(J) for J in jac(xv, uv, np.zeros(2))]
+        X = np.empty((2, 4))
+        model.rollout(xv, uv[None], dt, L, sa, X)
+        np.testing.assert_allclose(got[0].ravel(), X[1], rtol=1e-12, atol=1e-12)
+        A, B, W = model.jacobians(xv, uv, dt=dt, wheelbase=L, clamp=sa)
+        np.testing.assert_allclose(got[1], A, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(got[2], B, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(got[3][:, 1], W[:, 1], rtol=1e-9, atol=1e-10)
+        _, _, h_v, _, g, _ = model.clamped_acceleration(uv[0], xv[2], dt, sa)
+        # CasADi has no erfc: its Phi(z) = (1 + erf) / 2 loses all digits of the noise gain g far below the
+        # clamp (the kernel's g agrees with quadrature to 1e-11 there); both are then below 1e-5
+        if g > 1e-5:
+            np.testing.assert_allclose(got[3][:, 0], W[:, 0], rtol=1e-7, atol=1e-12)
+        else:
+            assert np.abs(got[3][:, 0]).max() < 1e-5 * dt and np.abs(W[:, 0]).max() < 1e-5 * dt
+        clamped += h_v != 0.0
+    assert clamped > 50
+
+
 @pytest.mark.parametrize("mode", [COV_CLOSED, COV_OPEN, COV_PRIOR], ids=["closed", "open", "prior"])
 def test_symbolic_algorithm_2_equals_variance_propagation(two_static, plans, mode):
     method = {COV_CLOSED: "cilqg", COV_OPEN: "open-cilqg", COV_PRIOR: "cilqg-cl"}[mode]
@@ -131,7 +162,7 @@ def test_the_oracle_detects_a_slowed_plan(two_static, plans, cilqr_oracle):
     U = plan.controls.copy()
     U[-10:, 0] -= 1.0   # brake for the last two seconds, past the gap: feasible, clearly not optimal
     X = np.empty_like(plan.states)
-    model.rollout(two_static.x0, U, two_static.dt, two_static.wheelbase, X)
+    model.rollout(two_static.x0, U, two_static.dt, two_static.wheelbase, 0.0, X)
     assert own_max_constraint(two_static, "cilqr", X, U) < 0.0
     slow_cost = plan_tracking_cost(X, U, two_static.ref, two_static.Q, two_static.R)
     r = solve_oracle(two_static, "cilqr", X, U)

@@ -108,7 +108,7 @@ def test_cold_first_takes_the_cold_solve_or_else_solves_as_before():
     the plan is the default's, bit for bit, with the same iterations (the default makes that cold run
     later) or, where phase I from the warm start then succeeds, with the cold run's too."""
     from dataclasses import replace
-    from cilqg.problem import get_method, control_bounds, kernel_belief, kernel_settings
+    from cilqg.problem import get_method, control_bounds, kernel_belief, kernel_settings, motion_clamp
     from cilqg.guess import track
     from cilqg.solver import evaluate_start
     from cilqg.timing import timer
@@ -120,7 +120,7 @@ def test_cold_first_takes_the_cold_solve_or_else_solves_as_before():
         u_lo, u_hi = control_bounds(problem, m)
         x0 = np.ascontiguousarray(problem.x0, float)
         U1 = track(x0, np.ascontiguousarray(X0, float), np.ascontiguousarray(U0, float), u_lo, u_hi, problem.dt,
-                   problem.wheelbase, np.empty((N + 1, 4)), np.empty((N, 2)))[1]
+                   problem.wheelbase, motion_clamp(problem, m), np.empty((N + 1, 4)), np.empty((N, 2)))[1]
         cmax = [evaluate_start(x0, np.ascontiguousarray(U, float), kernel_belief(problem), problem.obstacle_arrays(),
                                u_lo, u_hi, kernel_settings(problem, m, warm=True), np.empty((N + 1, 4)),
                                np.empty((N + 1, 4, 4)), timer(False)).cmax for U in (U1, U0)]

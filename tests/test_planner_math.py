@@ -229,7 +229,7 @@ def propagate(prob, X, U, mode):
     ok = variance_propagation(np.ascontiguousarray(X, float), np.ascontiguousarray(U, float),
                               np.ascontiguousarray(prob.cov0, float), np.ascontiguousarray(prob.sigma_w, float),
                               np.ascontiguousarray(prob.sigma_v, float), prob.meas_floor, prob.dt, prob.wheelbase,
-                              mode, Sigma, dS)
+                              0.0, mode, Sigma, dS)
     assert ok
     return Sigma, dS
 
@@ -360,7 +360,8 @@ def test_cov_none_is_zero(nominal):
     Sigma = np.full((U.shape[0] + 1, NX, NX), 7.0)
     dS = np.full_like(Sigma, 7.0)
     variance_propagation(X, U, np.ascontiguousarray(prob.cov0), np.ascontiguousarray(prob.sigma_w),
-                         np.ascontiguousarray(prob.sigma_v), prob.meas_floor, prob.dt, prob.wheelbase, COV_NONE, Sigma, dS)
+                         np.ascontiguousarray(prob.sigma_v), prob.meas_floor, prob.dt, prob.wheelbase, 0.0, COV_NONE,
+                         Sigma, dS)
     assert not Sigma.any() and not dS.any()
 
 
@@ -732,7 +733,7 @@ def total_cost(prob, cons, U, with_constraints=True, delta=None, t=None):
     strictly feasible plan uses the exact log barrier, ``delta = 0``."""
     N = prob.horizon
     X = np.empty((N + 1, NX))
-    model.rollout(np.ascontiguousarray(prob.x0, float), U, prob.dt, prob.wheelbase, X)
+    model.rollout(np.ascontiguousarray(prob.x0, float), U, prob.dt, prob.wheelbase, 0.0, X)
     ref, Q, R = (np.ascontiguousarray(a, float) for a in (prob.ref, prob.Q, prob.R))
     if with_constraints:
         return ilqr.evaluate(X, U, ref, Q, R, cons,

@@ -121,7 +121,7 @@ def test_an_infeasible_warm_start_that_phase_i_cannot_mend_at_t0_gets_a_stronger
             continue
         N, nc = problem.horizon, len(problem.constraint_names())
         u_lo, u_hi = control_bounds(problem, m)
-        U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, np.empty((N + 1, 4)),
+        U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, 0.0, np.empty((N + 1, 4)),
                    np.empty((N, 2)))[1]
         args = (kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
         default = kernel_settings(problem, m, warm=True)
@@ -171,10 +171,10 @@ def test_the_tracked_warm_start_returns_onto_the_previous_plan():
     N = problem.horizon
     target, U0 = shift_states(first.states, problem.dt), shift(first.controls)
     u_lo, u_hi = control_bounds(problem, get_method("cilqg"))
-    X_track, U_track = track(moved, target, U0, u_lo, u_hi, problem.dt, problem.wheelbase, np.empty((N + 1, 4)),
+    X_track, U_track = track(moved, target, U0, u_lo, u_hi, problem.dt, problem.wheelbase, 0.0, np.empty((N + 1, 4)),
                              np.empty((N, 2)))
     X_open = np.empty((N + 1, 4))
-    rollout(moved, U0, problem.dt, problem.wheelbase, X_open)
+    rollout(moved, U0, problem.dt, problem.wheelbase, 0.0, X_open)
     off = lambda X: np.abs(X[N // 2:, 1] - target[N // 2:, 1]).max()  # lateral error, second half
     assert off(X_track) < 0.3 * off(X_open) and off(X_track) < 0.1
     assert np.all(U_track > u_lo) and np.all(U_track < u_hi)          # strictly inside the bounds
@@ -495,7 +495,7 @@ def test_a_warm_start_that_runs_out_of_iterations_is_compared_with_the_cold_star
         from cilqg.guess import track
         N = problem.horizon
         u_lo, u_hi = control_bounds(problem, m)
-        U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, np.empty((N + 1, 4)),
+        U1 = track(problem.x0, X0, U0, u_lo, u_hi, problem.dt, problem.wheelbase, 0.0, np.empty((N + 1, 4)),
                    np.empty((N, 2)))[1]
         X, U, S = np.empty((N + 1, 4)), np.empty((N, 2)), np.empty((N + 1, 4, 4))
         alone = run_plan(problem.x0, U0, U1, problem.ref, problem.Q, problem.R, kernel_belief(problem),

@@ -92,8 +92,9 @@ def test_a_recovered_plan_keeps_the_other_constraints_and_violates_none_more_tha
         inset = RECOVERY_INSET * (u_hi - u_lo)
         U_start = np.clip(least.controls, u_lo + inset, u_hi - inset)
         X_start = np.empty_like(least.states)
-        rollout(np.asarray(problem.x0, float), U_start, problem.dt, problem.wheelbase, X_start)
-        c_start = _constraint_values(problem, X_start, covariance_along(problem, X_start, U_start, COV_PRIOR))
+        clamp = P.motion_clamp(problem, CL)
+        rollout(np.asarray(problem.x0, float), U_start, problem.dt, problem.wheelbase, clamp, X_start)
+        c_start = _constraint_values(problem, X_start, covariance_along(problem, X_start, U_start, COV_PRIOR, clamp))
         c = _constraint_values(problem, X, Sigma)
         violated = c_start >= 0.0
         assert np.all(relax[0] == 0.0) and np.all(relax[1:][~violated] == 0.0)      # only the violated pairs

@@ -32,7 +32,7 @@ def _pack(S):
 
 def _perturbed(problem, U, dU):
     X = np.empty((U.shape[0] + 1, 4))
-    rollout(problem.x0, U + dU, problem.dt, problem.wheelbase, X)
+    rollout(problem.x0, U + dU, problem.dt, problem.wheelbase, 0.0, X)
     return X
 
 
@@ -88,7 +88,7 @@ def test_the_augmented_riccati_recursion_is_algorithm_1s_without_a_belief():
     x0 = np.array([0.0, 0.0, 5.0, 0.1])
     U = np.column_stack([rng.normal(0.0, 0.5, N), rng.normal(0.0, 0.05, N)])
     X = np.empty((N + 1, 4))
-    rollout(x0, U, 0.2, 2.5, X)
+    rollout(x0, U, 0.2, 2.5, 0.0, X)
     ref = X + rng.normal(0.0, 0.3, X.shape)
     Qk = np.array([np.diag(rng.uniform(0.1, 2.0, 4)) for _ in range(N + 1)])
     Rm = np.diag([0.2, 3.0])
@@ -96,7 +96,7 @@ def test_the_augmented_riccati_recursion_is_algorithm_1s_without_a_belief():
     m = -np.einsum("kia,ka->ki", G, X) - rng.uniform(0.5, 3.0, (N + 1, nc))
     u_lo, u_hi = np.array([-4.0, -0.6]), np.array([3.0, 0.6])
     A, B, W = np.empty((N, 4, 4)), np.empty((N, 4, 2)), np.empty((N, 4, 2))
-    ilqr.linearize(X, U, 0.2, 2.5, A, B, W)
+    ilqr.linearize(X, U, 0.2, 2.5, 0.0, A, B, W)
     penalty = Penalty(BARRIER, 50.0, 0.0, 0.0)
     kff, Kfb = np.empty((N, 2)), np.empty((N, 2, 4))
     ok, dV1, dV2 = ilqr.backward_pass(X, U, A, B, ref, Qk, Rm, ilqr.Constraints(G, m, np.zeros_like(m), u_lo, u_hi),
