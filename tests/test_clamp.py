@@ -172,3 +172,58 @@ def test_one_step_mean_and_covariance_at_a_standstill_against_the_truth(a, v):
     plain = _one_step(x, u, 0.0)
     if a + v / DT < SA:                              # without the clamp the mean lags by a share of the spread
         assert abs(plain[2] - got_mean[2]) > 0.2 * np.sqrt(got_cov[2, 2])
+
+
+def test_cilqg_cl_plans_at_speed_are_those_without_the_clamp():
+    """Far above the clamp the kernels take the plain model: the built-in scenarios' CILQG-CL plans,
+    cold and warm, are bit for bit those of the same method without it."""
+    from dataclasses import replace
+
+    from cilqg.problem import shift, shift_states, solve
+    cl = get_method("cilqg-cl")
+    plain = replace(cl, clamp=False)
+    for name in ("two-static", "dynamic"):
+        problem = load(name).problem()
+        a, b = solve(problem, cl), solve(problem, plain)
+        assert np.array_equal(a.controls, b.controls) and np.array_equal(a.cov, b.cov)
+        warm = dict(warm_start=shift(a.controls), warm_states=shift_states(a.states, problem.dt))
+        assert np.array_equal(solve(problem, cl, **warm).controls, solve(problem, plain, **warm).controls)
+
+
+def test_open_loop_belief_from_a_standstill_against_sampled_truths():
+    """From a standstill, Algorithm 2 without updates under the clamp's motion against the truth's
+    open-loop rollouts (the simulator's clamp on every sample's own speed) of the same controls: the
+    along-track mean and spread over ten steps.  Without the clamp the mean lags the truth's drift by
+    up to 1.6 standard deviations and the spread is twice the truth's."""
+    from dataclasses import replace
+
+    from cilqg.belief import COV_OPEN, covariance_along
+    problem = load("two-static").problem()
+    x0 = np.array([20.0, 0.0, 0.0, 0.0])
+    K = 10
+    U = np.column_stack([np.array([0.0, -0.1, 0.1, 0.0, -0.3, 0.2, 0.0, 0.0, -0.05, 0.05]), np.zeros(K)])
+    P0 = np.diag([1e-6, 1e-6, 1e-8, 1e-8])
+    problem = replace(problem, x0=x0, cov0=P0, ref=problem.ref[:K + 1], Q=problem.Q[:K + 1], mov_mean=None,
+                      mov_cov=None)
+    rng = np.random.default_rng(12)
+    n = 20_000
+    xs = rng.multivariate_normal(x0, P0, n)
+    xs[:, 2] = np.maximum(xs[:, 2], 0.0)
+    truth = np.empty((K, n))
+    for k in range(K):
+        w = rng.normal(0.0, [SA, 0.02], (n, 2))
+        for i in range(n):
+            acc = max(U[k, 0] + w[i, 0], -xs[i, 2] / DT)
+            xs[i] = model.step(xs[i], U[k], np.array([acc - U[k, 0], w[i, 1]]), dt=DT, wheelbase=L)
+        truth[k] = xs[:, 0]
+    err, spread = {}, {}
+    for clamp in (SA, 0.0):
+        X = np.empty((K + 1, 4))
+        model.rollout(x0, U, DT, L, clamp, X)
+        Sigma = covariance_along(problem, X, U, COV_OPEN, clamp)
+        err[clamp] = np.abs(X[1:, 0] - truth.mean(axis=1)) / truth.std(axis=1)
+        spread[clamp] = np.sqrt(Sigma[1:, 0, 0]) / truth.std(axis=1)
+    assert err[SA][0] < 0.02 and abs(spread[SA][0] - 1.0) < 0.03      # one step: the moments
+    # then closer than without the clamp, in mean and spread (the clamp acts on each sample's own speed,
+    # the motion at the nominal's: ten steps open loop, 0.30 standard deviations behind, spread 0.82)
+    assert np.all(err[SA] < err[0.0]) and np.all(np.abs(spread[SA] - 1.0) < np.abs(spread[0.0] - 1.0))
