@@ -41,7 +41,7 @@ NU = 2  # a, delta
 NW = 2  # w_a, w_kappa
 
 _SERIES = 1e-2  # |phi| below which S, C and their derivatives use their Taylor series
-_CLAMP_FREE = 8.0  # z above which the clamp's statistical linearization is the plain model (corrections < 1e-15)
+_CLAMP_FREE = 8.0  # z above which the motion under the clamp is the plain model (its corrections < 1e-15)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
@@ -75,7 +75,7 @@ def clamped_acceleration(a, v, dt, clamp):
 
     The truth applies ``y = max(a + w_a, -v/T)`` with ``w_a ~ N(0, sigma_a^2)`` (N23).  With
     ``z = (a + v/T) / sigma_a`` (how far the command lies above the clamp), ``m1 = z Phi(z) + phi(z)``
-    and ``r = (z^2 + 1) Phi(z) + z phi(z) - m1^2`` (the truncated normal's moments)::
+    and ``r = (z^2 + 1) Phi(z) + z phi(z) - m1^2`` (the censored normal's moments)::
 
         h    = E[y] = a + sigma_a (phi(z) - z Phi(-z))      h_a = dh/da = Phi(z)
         h_v  = dh/dv = -Phi(-z) / T                         h_vv = dh_v/dv = phi(z) / (sigma_a T^2)

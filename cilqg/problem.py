@@ -228,13 +228,17 @@ def kernel_settings(problem, method, warm=False):
 def motion_clamp(problem, method):
     """The kernels' ``clamp`` for ``method`` on ``problem``: the actuator's acceleration std ``sigma_a``
     for a method whose motion is the mean under the truth's clamp (CILQG-CL, notes N30), else 0."""
-    return float(np.sqrt(problem.sigma_w[0, 0])) if method.clamp else 0.0
+    return _accel_std(problem) if method.clamp else 0.0
+
+
+def _accel_std(problem):
+    return float(np.sqrt(problem.sigma_w[0, 0]))
 
 
 def _settings_key(problem):
     """What of ``problem`` its kernel settings depend on, by value (the cache key of `_settings`)."""
     return (problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z), float(problem.meas_floor),
-            float(np.sqrt(problem.sigma_w[0, 0])))
+            _accel_std(problem))
 
 
 @lru_cache(maxsize=64)
