@@ -232,7 +232,7 @@ def speed_jacobians(v, theta, a, delta, dt, wheelbase, clamp, dA, dW):
     Px_g = 2.0 * P_phi + phi * (ct * dds - st * ddc)   # d(Px_d)/dphi
     Py_g = 2.0 * Qy_phi + phi * (st * dds + ct * ddc)  # d(Py_d)/dphi
     half_t2 = 0.5 * dt * dt
-    e = dt + half_t2 * h_v if h_v != 0.0 else dt
+    e = dt + half_t2 * h_v  # dt itself without the clamp (h_v = 0)
     for i in range(NX):
         for b in range(NX):
             dA[i, b] = 0.0

@@ -226,19 +226,16 @@ def kernel_settings(problem, method, warm=False):
 
 
 def motion_clamp(problem, method):
-    """The kernels' ``clamp`` for ``method`` on ``problem``: the actuator's acceleration std ``sigma_a``
-    for a method whose motion is the mean under the truth's clamp (CILQG-CL, notes N30), else 0."""
-    return _accel_std(problem) if method.clamp else 0.0
-
-
-def _accel_std(problem):
-    return float(np.sqrt(problem.sigma_w[0, 0]))
+    """The kernels' ``clamp`` (`solver.Settings.clamp`) for ``method`` on ``problem``: the actuator's
+    acceleration std ``sigma_a`` for a method whose motion is that under the truth's clamp (CILQG-CL,
+    notes N30), else 0."""
+    return kernel_settings(problem, method).clamp
 
 
 def _settings_key(problem):
     """What of ``problem`` its kernel settings depend on, by value (the cache key of `_settings`)."""
     return (problem.settings, float(problem.dt), float(problem.wheelbase), float(problem.z), float(problem.meas_floor),
-            _accel_std(problem))
+            float(np.sqrt(problem.sigma_w[0, 0])))
 
 
 @lru_cache(maxsize=64)
@@ -334,17 +331,17 @@ def solve(problem, method="cilqg", warm_start=None, profile=False, warm_states=N
     t0 = time.perf_counter()
     x0 = np.ascontiguousarray(problem.x0, float)
     warm = warm_start is not None
+    settings = _settings_by_start(*_settings_key(problem), m, warm)
     if warm:
         U0, U1 = np.ascontiguousarray(warm_start, dtype=float), _NO_START
         if warm_states is not None:
             U1 = track(x0, np.ascontiguousarray(warm_states, float), U0, u_lo, u_hi, float(problem.dt),
-                       float(problem.wheelbase), motion_clamp(problem, m), np.empty((N + 1, NX)), np.empty((N, NU)))[1]
+                       float(problem.wheelbase), settings[True].clamp, np.empty((N + 1, NX)), np.empty((N, NU)))[1]
         starts = [(U0, U1, True, "warm")]
     else:
         starts = cold_starts(problem, m, u_lo, u_hi, detour)
     common = (np.ascontiguousarray(problem.ref, float), np.ascontiguousarray(problem.Q, float),
               np.ascontiguousarray(problem.R, float), kernel_belief(problem), problem.obstacle_arrays(), u_lo, u_hi)
-    settings = _settings_by_start(*_settings_key(problem), m, warm)
     # whether a plan gets past the obstacles decides between starts (also between a cold solve's retries, N26)
     compared = warm or len(starts) > 1 or problem.settings.strong_retry
     gates = obstacle_gates(problem)

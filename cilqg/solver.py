@@ -303,7 +303,7 @@ def cilqg_algorithm(x0, U0, ref, Qk, Rm, belief, obstacles, u_lo, u_hi, settings
     Xprev, Uprev = work.Xprev, work.Uprev
     U[:] = U0
     if not start.evaluated:
-        rollout(x0, U, settings.dt, settings.wheelbase, settings.clamp, X)                                 # line 1
+        rollout(x0, U, settings.dt, settings.wheelbase, settings.clamp, X)                 # line 1
     t = settings.t0 if barrier else 1.0
     rho = settings.rho0
     status, outer, inner, J = STATUS_MAX_ITER, 0, 0, np.inf
