@@ -213,7 +213,10 @@ class DaskBackend:
         from distributed import as_completed
         futures = self.client.map(run_task, tasks, pure=False)
         pending = set(futures)
-        ac = as_completed(futures, with_results=True)
+        # Results are gathered here, not by as_completed(with_results=True): its gathers run on the
+        # client's loop and one still in flight when an interrupted campaign closes the client
+        # printed a CommClosedError traceback from tornado.
+        ac = as_completed(futures)
         del futures
         watch = _WorkerWatch(self, *on_workers_lost, say)
         try:
@@ -222,7 +225,8 @@ class DaskBackend:
                     watch.check()
                     time.sleep(_POLL_S)
                     continue
-                fut, out = next(ac)
+                fut = next(ac)
+                out = fut.result()
                 pending.discard(fut)
                 fut.release()
                 yield out
