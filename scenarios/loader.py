@@ -129,7 +129,7 @@ from . import limits as L
 from .scenario import Cost, MovingObstacle, Scenario, StaticObstacle
 from .table import ScenarioError, Table
 
-__all__ = ["ScenarioError", "BUILTIN_DIR", "builtin_names", "load", "loads"]
+__all__ = ["ScenarioError", "BUILTIN_DIR", "builtin_names", "load", "loads", "same_values"]
 
 BUILTIN_DIR = FilePath(__file__).resolve().parent
 
@@ -195,6 +195,16 @@ def loads(text, source="<string>"):
     except ScenarioError as exc:
         exc.source = source
         raise exc from None
+
+
+def same_values(text_a, text_b):
+    """Whether two scenario texts hold the same TOML values: they may differ in comments, blank lines,
+    quoting, a byte order mark and the order of keys.  False when either is missing or not TOML."""
+    try:
+        return (text_a is not None and text_b is not None
+                and tomllib.loads(text_a.removeprefix(_BOM)) == tomllib.loads(text_b.removeprefix(_BOM)))
+    except tomllib.TOMLDecodeError:
+        return False
 
 
 def _toml_message(exc, text):

@@ -280,6 +280,38 @@ def test_refuses_to_overwrite_or_resume_something_else(reference, scenario_file,
     assert rows(reference[0]) == before
 
 
+def test_a_resume_takes_a_scenario_file_changed_in_its_comments_only(reference, scenario_file, tmp_path, capsys):
+    """A comment, a blank line and reordered keys change the file's sha256 but not its scenario: the
+    resume goes on with the stored text (and says so); a changed value is still refused."""
+    run = tmp_path / "run"
+    shutil.copytree(reference[0], run)
+    with Store(run) as st:
+        before = st.run_meta()
+    text = open(scenario_file, encoding="utf-8").read()
+    lines = text.splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("p ="))
+    lines[first], lines[first + 1] = lines[first + 1], lines[first]   # two top-level keys swapped
+    edited = tmp_path / "edited.toml"
+    edited.write_text("# a note for the next reader\n\n" + "\n".join(lines) + "\n", encoding="utf-8")
+    assert loads(edited.read_text(encoding="utf-8")).text != before["scenario_text"]
+    assert cli.main(["validate", str(edited), "--resume", "--episodes", str(EPISODES + 1), "--methods", "cilqg",
+                     "--out", str(run), "--json"]) == 0
+    captured = capsys.readouterr()
+    head = captured.err.splitlines()
+    assert "comments and layout only" in head[0] and "x 9 episodes, 1 to run" in head[1], captured.err
+    with Store(run) as st:
+        after = st.run_meta()
+        assert st.finished("cilqg") == set(range(EPISODES + 1))
+    for key in ("scenario_text", "scenario_sha256", "scenario_name"):
+        assert after[key] == before[key]
+
+    changed = tmp_path / "changed.toml"
+    changed.write_text(edited.read_text(encoding="utf-8").replace("p = 0.98", "p = 0.97"), encoding="utf-8")
+    assert "p = 0.97" in changed.read_text(encoding="utf-8")
+    assert cli.main(["validate", str(changed), "--resume", "--out", str(run)]) == 2
+    assert "differs from the one stored" in capsys.readouterr().err
+
+
 def test_a_resume_asking_for_fewer_episodes_says_the_run_keeps_them_all(reference, scenario_file, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(reference[0], run)

@@ -702,3 +702,19 @@ def test_values_that_passed_check_but_crashed_plan_are_rejected(line, bad, expec
     """Each of these loaded before and then made the planner divide by zero or allocate gigabytes."""
     err = field_of(mutate((line, bad)))
     assert err.field == expected and "must be in" in err.message, str(err)
+
+
+@pytest.mark.parametrize("edit, same", [
+    pytest.param(lambda t: "# a comment\n\n" + t, True, id="comment-and-blank-line"),
+    pytest.param(lambda t: "\ufeff" + t, True, id="byte-order-mark"),
+    pytest.param(lambda t: t.replace('name = "base"', "name = 'base'"), True, id="quoting"),
+    pytest.param(lambda t: t.replace("p = 0.98\nhorizon = 20", "horizon = 20\np = 0.98"), True, id="key-order"),
+    pytest.param(lambda t: t.replace("p = 0.98", "p = 0.97"), False, id="a-value"),
+    pytest.param(lambda t: t.replace("p = 0.98", "p = 0.98\np = 0.97"), False, id="not-toml"),
+])
+def test_same_values_tells_a_comment_from_a_change(edit, same):
+    """What `cilqg validate --resume` accepts as the stored scenario: the same TOML values."""
+    edited = edit(BASE)
+    assert edited != BASE
+    assert loader.same_values(BASE, edited) is same
+    assert loader.same_values(None, BASE) is False

@@ -58,7 +58,7 @@ import time
 import numpy as np
 
 from cilqg.problem import METHODS
-from scenarios.loader import builtin_names, load
+from scenarios.loader import builtin_names, load, loads, same_values
 
 from .. import package_version
 from ..errors import CampaignAborted, UsageError
@@ -182,10 +182,14 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
     scenario = load(scenario_arg)
     sha = scenario_sha256(scenario)
 
-    stored, finished = None, {}
+    stored, finished, notes = None, {}, []   # notes: printed under the first line
     if resume:
         with Store(run_dir, readonly=True) as st:
             stored = st.run_meta()
+            if stored.get("scenario_sha256") != sha and same_values(stored.get("scenario_text"), scenario.text):
+                notes.append(f"scenario {scenario.source} differs from the one stored in {str(run_dir)!r} in "
+                             "its comments and layout only: the run goes on with the stored text")
+                scenario, sha = loads(stored["scenario_text"], source=scenario.source), stored["scenario_sha256"]
             if stored.get("scenario_sha256") != sha:
                 raise UsageError(f"--resume: scenario {scenario_arg!r} ({scenario.source}) differs from the one stored "
                                  f"in {str(run_dir)!r} ({stored.get('scenario_name')!r}, sha256 "
@@ -214,7 +218,6 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
     cores = usable_cores()
     wanted = jobs or cores
     jobs = max(1, min(wanted, cores, n_pending))
-    notes = []   # printed under the first line
     if jobs_arg is not None and jobs < jobs_arg and not scheduler:
         why = f"{counted(n_pending, 'episode')} to run" if n_pending <= cores else f"{cores} usable cores"
         notes.append(f"--jobs {jobs_arg} clamped to {jobs} ({why})")
