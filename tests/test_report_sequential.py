@@ -184,9 +184,10 @@ def test_a_fixed_n_report_says_fixed_n(small_scenario, tmp_path, capsys):
     text = (run / "report.md").read_text(encoding="utf-8")
     head, rows = _rows(_section(text, 0), "method")
     cell = dict(zip(head, rows[0]))
-    assert cell["stopping rule"].startswith("fixed n: Clopper–Pearson, Šidák-corrected")
+    assert cell["stopping rule"] == "fixed n, Clopper–Pearson (exact)"
+    assert cell["its family-wise upper bound"].endswith("(Šidák over 20 pairs)")
     # 5 episodes: no pair has the trials a zero count needs to show holds, and the cell says so
-    assert "interval exact" in cell["stopping rule"] and cell["under-sampled pairs"] == "20 of 20 (< 296 trials)"
+    assert cell["under-sampled pairs"] == "20 of 20 (< 296 trials)"
     sec = _section(text, 1)
     assert "Not applicable: fixed n" in sec and "![" not in sec
     assert len([b for b in sec.split("\n\n") if b.strip()]) == 2          # the heading and one line

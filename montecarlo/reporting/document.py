@@ -52,13 +52,14 @@ def is_sequential(s):
 
 
 def stopping_text(s):
-    """The stopping rule that produced the verdict, with its test and interval kind."""
+    """The stopping rule that produced the verdict and its test's interval kind, in a few words (the
+    correction over the pairs is the family-wise bound's cell; the text under the table explains)."""
     vd = s["verdict_detail"]
     if is_sequential(s):
-        return f"until settled: anytime-valid (mixture martingale, Bonferroni over {vd['pairs']} pairs)"
+        return "until settled, anytime-valid (mixture martingale)"
     if vd.get("interval") == "asymptotic":
-        return f"fixed n: importance sampling, asymptotic (CLT) intervals, Šidák-corrected over {vd['pairs']} pairs"
-    return f"fixed n: Clopper–Pearson, Šidák-corrected over {vd['pairs']} pairs (interval {vd.get('interval')})"
+        return "fixed n, importance sampling (asymptotic, CLT)"
+    return f"fixed n, Clopper–Pearson ({vd.get('interval')})"
 
 
 def decided_text(s):
