@@ -14,6 +14,7 @@ from obstacle_views import check_obstacles_in_view
 from montecarlo.results.stats import summarize
 from montecarlo.results.stats import SUMMARIZE_KEYS
 from montecarlo.results.store import Store
+from scenarios.loader import load, loads
 
 from conftest import SHORT_GAP
 
@@ -288,6 +289,47 @@ def test_the_fan_shows_every_obstacle_whole(campaign):
         assert len(check_obstacles_in_view(fig, len(scenario.obstacles))) == len(data) == len(METHODS)
     finally:
         pyplot().close(fig)
+
+
+def test_spaced_labels_keeps_each_label_that_overlaps_none_kept():
+    from matplotlib.transforms import Bbox
+    from montecarlo.reporting.fan import spaced_labels
+    row = [Bbox.from_bounds(10.0 * i, 0.0, 14.0, 9.0) for i in range(7)]   # each overlaps the next
+    assert spaced_labels(row) == [0, 2, 4, 6]
+    back = row + [Bbox.from_bounds(5.0, 4.0, 14.0, 9.0)]                  # a path turning back over label 0
+    assert spaced_labels(back) == [0, 2, 4, 6]
+    apart = [Bbox.from_bounds(20.0 * i, 0.0, 14.0, 9.0) for i in range(4)]
+    assert spaced_labels(apart) == [0, 1, 2, 3] and spaced_labels([]) == []
+
+
+def test_the_fan_labels_of_a_slow_moving_obstacle_do_not_pile_up(campaign):
+    """A slow moving obstacle (0.3 or 0.05 m/s) passes 0.6 or 0.1 m between its 2-s squares, under a
+    label's width in a zoomed-out panel: the labels were drawn on top of each other; now no two overlap,
+    and a fast one (4 m/s) keeps every label."""
+    from montecarlo.reporting.data import load_campaign
+    from montecarlo.reporting.fan import fan_figure
+    from montecarlo.reporting.style import pyplot
+    _, _, _, data = load_campaign(campaign)
+    for speed in ("0.3", "0.05", "4.0"):
+        scenario = loads(load("dynamic").text.replace("speed = 4.0 ", f"speed = {speed} "))
+        assert scenario.moving_obstacles[0].speed == float(speed)
+        squares = len(np.arange(0.0, scenario.dt * scenario.episode_steps + 1e-9, 2.0))
+        fig = fan_figure(data[:1], scenario)
+        try:
+            fig.canvas.draw()
+            ax = fig.axes[0]
+            labels = [t for t in ax.texts if t.get_text().endswith(" s")]
+            boxes = [t.get_window_extent() for t in labels]
+            assert labels and labels[0].get_text() == "0 s", speed
+            for i, a in enumerate(boxes):
+                for b in boxes[i + 1:]:
+                    assert not a.overlaps(b), (speed, a, b)
+            if speed == "4.0":     # 8 m apart: every square keeps its label
+                assert len(boxes) == squares
+            elif speed == "0.05":  # 0.1 m apart: most lose theirs
+                assert len(boxes) < squares / 2
+        finally:
+            pyplot().close(fig)
 
 
 def test_the_violations_by_replan_plot_stacks_every_violated_step_once(campaign):

@@ -8,7 +8,7 @@ from .drawing import draw_obstacles, grown_obstacles
 from .plots import DPI
 from .style import OBSTACLE_COLOR, RC, REFERENCE_COLOR, VIOLATION_COLOR, pyplot, save_png
 
-__all__ = ["plot_fan", "fan_figure", "MAX_FAN_PATHS"]
+__all__ = ["plot_fan", "fan_figure", "spaced_labels", "MAX_FAN_PATHS"]
 
 MAX_FAN_PATHS = 300          # paths drawn per method
 
@@ -25,6 +25,8 @@ def fan_figure(data, scenario, max_paths=MAX_FAN_PATHS, seed=0):
     plt = pyplot()
     from matplotlib.collections import LineCollection
     from matplotlib.lines import Line2D
+    from matplotlib.patheffects import withStroke
+    halo = withStroke(linewidth=2.0, foreground="white")
     rng = np.random.default_rng(seed)
     sel = {md.name: fan_selection(md, max_paths, rng) for md in data}
     pts = []
@@ -63,6 +65,7 @@ def fan_figure(data, scenario, max_paths=MAX_FAN_PATHS, seed=0):
         for ax in flat[len(data):]:
             ax.set_visible(False)
         ref = None
+        time_labels = []   # per moving obstacle and panel: its squares' time labels, in time order
         if scenario is not None:
             s_lo = min(scenario.reference.project(q) for q in (lo, hi, [lo[0], hi[1]], [hi[0], lo[1]]))
             s_hi = max(scenario.reference.project(q) for q in (lo, hi, [lo[0], hi[1]], [hi[0], lo[1]]))
@@ -79,9 +82,10 @@ def fan_figure(data, scenario, max_paths=MAX_FAN_PATHS, seed=0):
                     tm = np.arange(0.0, t_end + 1e-9, 2.0)
                     mk, _ = mo.nominal(tm)
                     ax.plot(mk[:, 0], mk[:, 1], "s", color=OBSTACLE_COLOR, ms=4, zorder=2.3)
-                    for tt, q in zip(tm, mk):
-                        ax.annotate(f"{tt:g} s", q, xytext=(0, 5), textcoords="offset points", ha="center",
-                                    fontsize=7, color=OBSTACLE_COLOR)
+                    time_labels.append([ax.annotate(f"{tt:g} s", q, xytext=(0, 5), textcoords="offset points",
+                                                    ha="center", fontsize=7, color=OBSTACLE_COLOR, zorder=6,
+                                                    path_effects=[halo])   # readable over the paths
+                                        for tt, q in zip(tm, mk)])
                 if scenario.moving_obstacles:
                     handles.append(Line2D([], [], color=OBSTACLE_COLOR, lw=1.8, ls="-.", marker="s", ms=4,
                                           label="moving obstacle: mean path\n(squares: its position at t)"))
@@ -132,6 +136,23 @@ def fan_figure(data, scenario, max_paths=MAX_FAN_PATHS, seed=0):
             else:
                 ax.legend(handles=handles, loc="best", fontsize=7)
         fig.suptitle("True closed-loop paths (x, y) of the episodes over the obstacles")
+        if time_labels:   # where the panel is laid out, a slow obstacle's labels would lie on each other
+            fig.draw_without_rendering()
+            for group in time_labels:
+                keep = set(spaced_labels([t.get_window_extent() for t in group]))
+                for i, t in enumerate(group):
+                    if i not in keep:
+                        t.remove()
         return fig
+
+
+def spaced_labels(boxes):
+    """Indices of the labels to keep of those whose display ``boxes`` (matplotlib ``Bbox``) are given in
+    order: each that overlaps none of those kept before it."""
+    keep = []
+    for i, b in enumerate(boxes):
+        if not any(b.overlaps(boxes[j]) for j in keep):
+            keep.append(i)
+    return keep
 
 
