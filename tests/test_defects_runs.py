@@ -545,6 +545,36 @@ def test_dask_lost_all_workers_says_so_and_stops(scenario_file, tmp_path, capsys
     assert 0 < len(rows(out)[0]) < 1000
 
 
+def test_a_result_lost_with_its_worker_stops_the_campaign_instead_of_waiting_forever():
+    """A worker that leaves takes the results it holds with it.  Gathered in the campaign's thread, a
+    finished batch's result lost that way waited for ever (a CI run hung in the test above); now the
+    wait watches the workers and stops as ``--on-workers-lost stop:1`` tells."""
+    import logging
+    from distributed import LocalCluster, wait
+    from montecarlo.runs.backends import DaskBackend, WorkersLost, _gather, _WorkerWatch
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster:
+        backend = DaskBackend(cluster.scheduler_address, 1)
+        try:
+            future = backend.client.submit(sum, [40, 2], pure=False)
+            wait(future)
+            assert future.status == "finished" and _gather(future, None) == 42   # no wait: no watch
+            said = []
+            watch = _WorkerWatch(backend, "stop", 1.0, said.append)
+            cluster.scale(0)
+            deadline = time.monotonic() + 60
+            while backend.count_workers() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert backend.count_workers() == 0
+            t0 = time.monotonic()
+            with pytest.raises(WorkersLost):
+                _gather(future, watch)
+            assert time.monotonic() - t0 < 30
+            assert said and said[0].startswith("Dask: lost all workers")
+        finally:
+            backend.close()
+
+
 @pytest.mark.parametrize("flags, needle", [
     (["--on-workers-lost", "wait"], "--on-workers-lost needs --backend dask"),
     (["--backend", "dask", "--on-workers-lost", "later"], "--on-workers-lost"),

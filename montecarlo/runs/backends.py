@@ -157,6 +157,17 @@ class _WorkerWatch:
             raise WorkersLost(f"no Dask worker on {self.backend.address} for {self.grace:g} s")
 
 
+def _gather(future, watch):
+    """The finished ``future``'s result.  A worker that leaves takes the results it holds with it, and
+    the scheduler computes them again once a worker is there: while it waits, ``watch`` (a
+    `_WorkerWatch`) says so and stops the campaign as ``--on-workers-lost`` tells."""
+    while True:
+        try:
+            return future.result(timeout=_WORKER_CHECK_S)
+        except TimeoutError:
+            watch.check()
+
+
 def start_dask(scheduler, jobs):
     """A connected `DaskBackend`.  A Ctrl-C while it starts is handled once it has (`cilqg.interrupts`):
     a local cluster interrupted while its workers started could not be closed ("AssertionError:
@@ -213,9 +224,9 @@ class DaskBackend:
         from distributed import as_completed
         futures = self.client.map(run_task, tasks, pure=False)
         pending = set(futures)
-        # Results are gathered here, not by as_completed(with_results=True): its gathers run on the
-        # client's loop and one still in flight when an interrupted campaign closes the client
-        # printed a CommClosedError traceback from tornado.
+        # Results are gathered here (`_gather`), not by as_completed(with_results=True): its gathers
+        # run on the client's loop, and one still in flight when an interrupted campaign closes the
+        # client printed a CommClosedError traceback from tornado.
         ac = as_completed(futures)
         del futures
         watch = _WorkerWatch(self, *on_workers_lost, say)
@@ -226,7 +237,7 @@ class DaskBackend:
                     time.sleep(_POLL_S)
                     continue
                 fut = next(ac)
-                out = fut.result()
+                out = _gather(fut, watch)
                 pending.discard(fut)
                 fut.release()
                 yield out
