@@ -34,6 +34,7 @@ MAX_BATCH = 16
 WORKERS_LOST_GRACE_S = 60.0
 _POLL_S = 0.1           # how often the Dask loop looks for finished batches
 _WORKER_CHECK_S = 1.0   # how often it asks the scheduler how many workers it has
+_GATHER_MAX_S = 30.0    # the longest a gather waits before it asks again
 #: Thread-pool sizes pinned to 1 in the workers (one episode per core).
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
                "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS", "NUMBA_NUM_THREADS")
@@ -160,12 +161,15 @@ class _WorkerWatch:
 def _gather(future, watch):
     """The finished ``future``'s result.  A worker that leaves takes the results it holds with it, and
     the scheduler computes them again once a worker is there: while it waits, ``watch`` (a
-    `_WorkerWatch`) says so and stops the campaign as ``--on-workers-lost`` tells."""
+    `_WorkerWatch`) says so and stops the campaign as ``--on-workers-lost`` tells.  Each try waits
+    twice as long as the last (1 s to `_GATHER_MAX_S`), so that a result slow to transfer arrives."""
+    timeout = _WORKER_CHECK_S
     while True:
         try:
-            return future.result(timeout=_WORKER_CHECK_S)
+            return future.result(timeout=timeout)
         except TimeoutError:
             watch.check()
+            timeout = min(2.0 * timeout, _GATHER_MAX_S)
 
 
 def start_dask(scheduler, jobs):
