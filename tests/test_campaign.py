@@ -2,6 +2,7 @@
 import json
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -287,8 +288,7 @@ def test_a_resume_takes_a_scenario_file_changed_in_its_comments_only(reference, 
     shutil.copytree(reference[0], run)
     with Store(run) as st:
         before = st.run_meta()
-    text = open(scenario_file, encoding="utf-8").read()
-    lines = text.splitlines()
+    lines = Path(scenario_file).read_text(encoding="utf-8").splitlines()
     first = next(i for i, line in enumerate(lines) if line.startswith("p ="))
     lines[first], lines[first + 1] = lines[first + 1], lines[first]   # two top-level keys swapped
     edited = tmp_path / "edited.toml"

@@ -186,14 +186,14 @@ def _plan(scenario_arg, methods, episodes, jobs, seed, out, resume, log, backend
     if resume:
         with Store(run_dir, readonly=True) as st:
             stored = st.run_meta()
-            if stored.get("scenario_sha256") != sha and same_values(stored.get("scenario_text"), scenario.text):
+            if stored.get("scenario_sha256") != sha:
+                if not same_values(stored.get("scenario_text"), scenario.text):
+                    raise UsageError(f"--resume: scenario {scenario_arg!r} ({scenario.source}) differs from the one "
+                                     f"stored in {str(run_dir)!r} ({stored.get('scenario_name')!r}, sha256 "
+                                     f"{str(stored.get('scenario_sha256'))[:12]} vs {sha[:12]})")
                 notes.append(f"scenario {scenario.source} differs from the one stored in {str(run_dir)!r} in "
                              "its comments and layout only: the run goes on with the stored text")
                 scenario, sha = loads(stored["scenario_text"], source=scenario.source), stored["scenario_sha256"]
-            if stored.get("scenario_sha256") != sha:
-                raise UsageError(f"--resume: scenario {scenario_arg!r} ({scenario.source}) differs from the one stored "
-                                 f"in {str(run_dir)!r} ({stored.get('scenario_name')!r}, sha256 "
-                                 f"{str(stored.get('scenario_sha256'))[:12]} vs {sha[:12]})")
             if seed is not None and seed != stored.get("seed"):
                 raise UsageError(f"--resume: --seed {seed} differs from the stored seed {stored.get('seed')}")
             seed = int(stored["seed"])
